@@ -1,26 +1,27 @@
 """Intensity renderer: pinhole and panoramic views of a scan, with depth, index and validity maps.
 
-Renders feed photo↔scan matching and resection (called in loops), so they are built for speed
-with numpy and a few OpenCV calls (no compiled code of our own):
+Renders feed photo↔scan matching and resection (called in loops), so they are built for speed:
+the per-point and per-pixel passes are compiled (numba, :mod:`photoreg._zkernel`, parallel over
+image bands or rows), the image-wide filters are OpenCV calls.
 
 * **Prepared scan** (:func:`prepare_scan`, cached on the scan object): finite points shifted by a
   rounded offset near their median (float64) and stored as float32 (N, 3) in Morton order, cut
   into blocks of 4096 with bounding boxes; per-point spacing and footprint lattice vectors. The
   camera pose is moved into the local frame in float64, so georeferenced coordinates (UTM,
   10⁶ m) lose no precision.
-* **Projection**: blocks outside the frustum are skipped; the rest go through
-  ``cv2.perspectiveTransform`` (a 4×4 matrix returning ``(u, v, 1/z)``) and ``cv2.inRange`` in
-  chunks on a small thread pool. Distortion (OpenCV k1 k2 p1 p2 k3) is applied to the survivors.
+* **Projection**: blocks outside the frustum are skipped; the rest go through one compiled pass
+  (float64 transform, OpenCV k1 k2 p1 p2 k3 distortion up to its monotone radius, image and near
+  bounds) that also computes the footprints.
 * **Footprints**: a point covers the pixels of its footprint: the image of the disk
   ``{α eh + β ev : α² + β² ≤ (0.75 · splat_scale)²}`` spanned by its scan-lattice vectors (grid
   neighbours, or a tangent basis from normals), an ellipse that follows perspective, surface
   slant and scan anisotropy (so grazing silhouettes do not spill), widened to ≥ ½ px as in EWA
   splatting; without a lattice a disk of radius ``0.75 · splat_scale · f · spacing / z``
   (spacing from a voxel-hash density). Radii are capped at ``max_splat_radius``.
-* **Z-buffer**: one ``np.minimum.at`` per footprint offset over int64 keys
-  ``(float32 bits of z_eff) << 32 | sample``, ``z_eff = z (1 + tol · δ² / (r + ½)²)``: below the
-  depth tolerance the point nearest to the pixel wins, a surface nearer by more than the
-  tolerance always wins. The key gives depth and point index at once; no sort anywhere.
+* **Z-buffer**: each pixel keeps the minimum int64 key ``(float32 bits of z_eff) << 32 | sample``,
+  ``z_eff = z (1 + tol · δ² / (r + ½)²)``: below the depth tolerance the point nearest to the
+  pixel wins, a surface nearer by more than the tolerance always wins. A second pass shows, at
+  each pixel, the front-surface point nearest to its centre (:func:`_reselect_nearest`).
 * **Occlusion safety**: far points must not show through gaps between the points of a near
   surface. A pixel is hidden when along at least 3 of 4 image axes there are clearly nearer
   pixels *on both sides* within a few pixels (one-sided line erosions of the 2×2 min-pooled
@@ -42,7 +43,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import time
 import weakref
 from collections import OrderedDict
@@ -60,8 +60,6 @@ __all__ = ["Render", "RenderScan", "prepare_scan", "render_pinhole", "render_pan
 log = logging.getLogger(__name__)
 
 NORMALIZE_METHODS = ("percentile", "rank", "clahe", "minmax", None)
-_KEY_EMPTY = np.iinfo(np.int64).max
-_LOW32 = np.int64(0xFFFFFFFF)
 _FOOTPRINT = 0.75  # disk radius per projected point spacing: covers a square lattice (≥ 1/√2)
 _ANISO = 40.0  # grid lattice vectors more anisotropic than this are across a depth edge
 
@@ -212,7 +210,6 @@ class RenderScan:
         self._tree = None
         self._attr_cache: dict = {}
         self._padded: dict = {}
-        self._ids_x: np.ndarray | None = None
 
     def __reduce__(self):  # a pickled scan carries no render cache (it is rebuilt on demand)
         return (_no_cache, ())
@@ -223,9 +220,9 @@ class RenderScan:
         j = np.asarray(j).astype(np.int64, copy=False)
         if self.ids is None:
             return j
-        if self._ids_x is None:
-            self._ids_x = np.append(self.ids, -1)
-        return self._ids_x.take(np.where(j >= 0, j, len(self.ids)))
+        from . import _zkernel
+
+        return _zkernel.take(self.ids, j, -1)
 
     def _take(self, arr):
         return arr if self.ids is None else arr[self.ids]
@@ -642,135 +639,18 @@ def _prescale(vals: np.ndarray, kind: str, scan: Scan, method) -> np.ndarray:
 
 
 # ============================================================================ z-buffer core
-_RING_CACHE: dict[int, tuple] = {}
-
-
-def _rings(rmax: int):
-    """Integer pixel offsets of a disk, grouped by squared distance: (d2 values, list of offset arrays)."""
-    if rmax not in _RING_CACHE:
-        r = np.arange(-rmax, rmax + 1)
-        dx, dy = np.meshgrid(r, r)
-        d2 = (dx * dx + dy * dy).ravel()
-        dx = dx.ravel()
-        dy = dy.ravel()
-        keep = (d2 > 0) & (d2 <= rmax * rmax)
-        vals = np.unique(d2[keep])
-        offs = [np.stack([dx[d2 == v], dy[d2 == v]], axis=1) for v in vals]
-        _RING_CACHE[rmax] = (vals.astype(np.float32), offs)
-    return _RING_CACHE[rmax]
-
-
 def _zbuffer(u, v, z, r, width, height, tol, *, q=None, wrap=False):
-    """Splat points into an int64 key buffer (H·W); returns (keys, n_samples).
+    """Splat points into a z-buffer; returns (sample row per pixel (H·W), ``len(z)`` where empty; n_samples).
 
     ``u, v`` float32 pixel coordinates already inside the image, ``z`` > 0 depth, ``r`` float32
     footprint (bounding) radius in pixels or None; ``q = (qa, qb, qc)``: elliptical footprints
-    ``qa dx² + qb dx dy + qc dy² ≤ 1`` inside the bounding disk. Keys are
-    ``(float32 bits of z_eff) << 32 | sample row``.
+    ``qa dx² + qb dx dy + qc dy² ≤ 1`` inside the bounding disk. A pixel keeps the sample with the
+    smallest ``(z_eff, row)``, ``z_eff = z (1 + tol δ² / (r + ½)²)`` (compiled kernel,
+    :mod:`photoreg._zkernel`).
     """
-    n = len(z)
-    npx = width * height
-    ix = (u + np.float32(0.5)).astype(np.int32)
-    iy = (v + np.float32(0.5)).astype(np.int32)
-    np.minimum(ix, width - 1, out=ix)
-    np.minimum(iy, height - 1, out=iy)
-    idt = np.int32 if npx < 2**31 else np.int64
-    pix = iy.astype(idt)
-    pix *= width
-    pix += ix
-    keys = z.view(np.int32).astype(np.int64)
-    keys <<= 32
-    keys |= np.arange(n, dtype=np.int64)
-    kb = np.full(npx, _KEY_EMPTY, np.int64)
-    np.minimum.at(kb, pix, keys)
-    del keys
-    n_samples = n
-    if r is None:
-        return kb, n_samples
-    sel = np.flatnonzero(r >= 1.0)
-    if not len(sel):
-        return kb, n_samples
-    rmax = int(math.ceil(float(r[sel].max())))
-    d2v, offs = _rings(rmax)
-    rs = r[sel]
-    count = np.searchsorted(d2v, rs * rs, side="right").astype(np.int16)
-    # points whose whole footprint lies inside the image need no bounds test
-    reach = np.ceil(rs).astype(np.int32)
-    xs_, ys_ = ix[sel], iy[sel]
-    inner = (ys_ >= reach) & (ys_ < height - reach)
-    if not wrap:
-        inner &= (xs_ >= reach) & (xs_ < width - reach)
-    for group, bounds in ((np.flatnonzero(inner), False), (np.flatnonzero(~inner), True)):
-        if not len(group):
-            continue
-        g_sel = sel[group]
-        g_cnt = count[group]
-        order = np.argsort(-g_cnt, kind="stable")  # radix sort on int16: prefix j = points with ring ≥ j
-        g_sel = g_sel[order]
-        g_cnt = g_cnt[order]
-        n_samples += _splat_rings(kb, g_sel, g_cnt, d2v, offs, ix, iy, pix, z, r, q, tol, width, height, idt,
-                                  bounds, wrap)
-    return kb, n_samples
+    from . import _zkernel
 
-
-def _splat_rings(kb, sel, count, d2v, offs, ix, iy, pix, z, r, q, tol, width, height, idt, bounds, wrap) -> int:
-    """Footprint samples of the points ``sel`` (sorted by ring count, descending) into ``kb``."""
-    n_samples = 0
-    ends = np.searchsorted(-count, -np.arange(1, len(d2v) + 1), side="right")  # n points with count ≥ j+1
-    zs = z[sel]
-    pen = np.float32(tol) / (r[sel] + np.float32(0.5)) ** 2
-    ixs = ix[sel]
-    iys = iy[sel]
-    pixs = pix[sel]
-    js = sel.astype(np.int64)
-    if q is not None:
-        qas, qbs, qcs = (a[sel] for a in q)
-    for j, d2 in enumerate(d2v):
-        m = int(ends[j])
-        if m == 0:
-            break
-        zeff = zs[:m] * (np.float32(1.0) + pen[:m] * d2)
-        k = zeff.view(np.int32).astype(np.int64)
-        k <<= 32
-        k |= js[:m]
-        xs0 = ixs[:m]
-        ys0 = iys[:m]
-        p0 = pixs[:m]
-        if q is not None:
-            qa_, qb_, qc_ = qas[:m], qbs[:m], qcs[:m]
-        for dx, dy in offs[j]:
-            dx = int(dx)
-            dy = int(dy)
-            ok = None
-            if q is not None:
-                qq = qa_ * np.float32(dx * dx)
-                qq += qb_ * np.float32(dx * dy)
-                qq += qc_ * np.float32(dy * dy)
-                ok = qq <= np.float32(1.0)
-            if bounds:
-                yy = ys0 + dy
-                okb = (yy >= 0) & (yy < height)
-                if not wrap:
-                    xx = xs0 + dx
-                    okb &= (xx >= 0) & (xx < width)
-                ok = okb if ok is None else ok & okb
-            if wrap:
-                xx = xs0 + dx
-                xx %= width
-                p = (ys0 + dy).astype(idt) * width + xx
-            else:
-                p = p0 + (dy * width + dx)
-            if ok is None:
-                np.minimum.at(kb, p, k)
-                n_samples += m
-                continue
-            idx = np.flatnonzero(ok)
-            if len(idx) == m:
-                np.minimum.at(kb, p, k)
-            elif len(idx):
-                np.minimum.at(kb, p.take(idx), k.take(idx))
-            n_samples += len(idx)
-    return n_samples
+    return _zkernel.splat(u, v, z, r, q, tol, width, height, wrap)
 
 
 def _line_kernels(R: int):
@@ -858,36 +738,12 @@ def _fill_holes(jbuf: np.ndarray, depth: np.ndarray, rad: np.ndarray, width: int
     holes = (closed.reshape(-1) > 0) & ~valid
     if region is not None:
         holes &= region
-    cand = np.flatnonzero(holes).astype(np.int32 if (height + 2) * (width + 2) < 2**31 else np.int64)
-    filled = 0
-    wp = width + 2
-    offs = np.array([-wp - 1, -wp, -wp + 1, -1, 1, wp - 1, wp, wp + 1], cand.dtype)
-    dp = np.full((height + 2, wp), np.inf, np.float32)
-    dpi = dp[1:-1, 1:-1]
-    for _ in range(steps):
-        if not len(cand):
-            break
-        dpi[...] = depth.reshape(height, width)
-        cy, cx = np.divmod(cand, width)
-        nb = ((cy + 1) * wp + (cx + 1))[:, None] + offs[None, :]
-        nd = dp.reshape(-1).take(nb)
-        best = np.argmin(nd, axis=1)
-        rows_ = np.arange(len(cand))
-        ok = np.isfinite(nd[rows_, best])
-        if not ok.any():
-            break
-        sy, sx = np.divmod(nb[rows_[ok], best[ok]], wp)
-        src = (sy - 1) * width + (sx - 1)
-        dst = cand[ok]
-        jbuf[dst] = jbuf[src]
-        depth[dst] = depth[src]
-        rad[dst] = rad[src] + 1.0
-        filled += len(dst)
-        cand = cand[~ok]
-    return filled
+    from . import _zkernel
+
+    return _zkernel.fill(np.flatnonzero(holes), jbuf, depth, rad, width, height, steps)
 
 
-def _reselect_nearest(kb: np.ndarray, u, v, z, r, width: int, height: int, tol: float, R: int = 2) -> np.ndarray:
+def _reselect_nearest(rows: np.ndarray, u, v, z, r, sel, width: int, height: int, tol: float, R: int = 2):
     """Among the front-surface points near each pixel, show the one that projects closest to it.
 
     The z-buffer lets the nearest sample win within a footprint; on a slanted surface that is
@@ -896,66 +752,21 @@ def _reselect_nearest(kb: np.ndarray, u, v, z, r, width: int, height: int, tol: 
     pixel looks at the points shown within ``R`` px whose depth is within ``tol`` of its own and
     whose footprint covers it, and takes the one nearest to its centre: the image becomes the
     Voronoi image of the visible points, unbiased. Depth and index follow the chosen point.
+    Returns (local point index, depth, radius) per pixel, as :func:`_decode`.
     """
-    n = len(z)
-    rows = (kb & _LOW32).reshape(height, width)
-    np.minimum(rows, n, out=rows)
-    have = rows < n
-    if not have.any():
-        return kb
-    ux = np.append(u.astype(np.float32), np.float32(1e9))
-    vx = np.append(v.astype(np.float32), np.float32(1e9))
-    zx = np.append(z.astype(np.float32), np.float32(np.inf))
-    rx = np.append((r if r is not None else np.zeros(n, np.float32)).astype(np.float32), np.float32(0))
-    cover = (rx + np.float32(0.75)) ** 2
-    yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
-    pad = np.pad(rows, R, constant_values=n)
-    best = rows.copy()
-    zc = zx.take(rows)
-    bd = (ux.take(rows) - xx) ** 2 + (vx.take(rows) - yy) ** 2
-    lo = zc * np.float32(1 - tol)
-    hi = zc * np.float32(1 + tol)
-    for dy in range(-R, R + 1):
-        for dx in range(-R, R + 1):
-            if dx == 0 and dy == 0:
-                continue
-            c = pad[R + dy:R + dy + height, R + dx:R + dx + width]
-            d = (ux.take(c) - xx) ** 2 + (vx.take(c) - yy) ** 2
-            zcand = zx.take(c)
-            ok = (d < bd) & (zcand >= lo) & (zcand <= hi) & (d <= cover.take(c))
-            best = np.where(ok, c, best)
-            bd = np.where(ok, d, bd)
-    best[~have] = n
-    zkey = zx.take(best).view(np.int32).astype(np.int64)
-    out = np.where(have, (zkey << 32) | best, kb.reshape(height, width))
-    return out.reshape(-1)
+    from . import _zkernel
+
+    return _zkernel.reselect(rows, u, v, z, r, sel, width, height, tol, R)
 
 
-def _decode(kb: np.ndarray, z: np.ndarray, r: np.ndarray | None, sel: np.ndarray):
-    """Key buffer → (local point index, depth, radius) per pixel; ``sel`` maps sample rows to points.
+def _decode(rows: np.ndarray, z: np.ndarray, r: np.ndarray | None, sel: np.ndarray):
+    """Sample row per pixel (``len(z)``: empty) → (local point index (−1), depth (inf), radius (0)) per pixel."""
+    from . import _zkernel
 
-    Dense gathers only: the empty key's low 32 bits exceed any row, so ``min(low, n)`` points empty
-    pixels at an extra sentinel row (index −1, depth inf, radius 0).
-    """
-    n = len(z)
-    low = kb & _LOW32
-    np.minimum(low, n, out=low)
-    jdt = np.int32 if n < 2**31 - 1 and (len(sel) == 0 or int(sel[-1]) < 2**31 - 1) else np.int64
-    sel_x = np.empty(n + 1, jdt)
-    sel_x[:n] = sel
-    sel_x[n] = -1
-    z_x = np.empty(n + 1, np.float32)
-    z_x[:n] = z
-    z_x[n] = np.inf
-    jbuf = sel_x.take(low)
-    depth = z_x.take(low)
-    if r is not None:
-        r_x = np.empty(n + 1, np.float32)
-        r_x[:n] = r
-        r_x[n] = 0
-        rad = r_x.take(low)
-    else:
-        rad = np.zeros(kb.shape, np.float32)
+    jdt = np.int32 if len(sel) == 0 or int(sel[-1]) < 2**31 - 1 else np.int64
+    jbuf = _zkernel.take(sel.astype(jdt, copy=False), rows, -1)
+    depth = _zkernel.take(np.asarray(z, np.float32), rows, np.inf)
+    rad = _zkernel.take(np.asarray(r, np.float32), rows, 0) if r is not None else np.zeros(rows.shape, np.float32)
     return jbuf, depth, rad
 
 
@@ -972,12 +783,14 @@ def _auto_occlusion_radius(rad: np.ndarray, jbuf: np.ndarray) -> int:
 def _finish(rs: RenderScan, vals: np.ndarray, kind: str, jbuf: np.ndarray, depth: np.ndarray, rad: np.ndarray,
             width: int, height: int, normalize, extra_img=None):
     """Gather values, normalize, assemble the output arrays."""
-    n = len(vals)
+    from . import _zkernel
+
     have = jbuf >= 0
-    jl = np.where(have, jbuf, n)
     colour = vals.ndim == 2
-    vals_x = rs.padded(vals)
-    raw = _take_rows(vals_x, jl) if colour else vals_x.take(jl)
+    if colour:
+        raw = _take_rows(rs.padded(vals), np.where(have, jbuf, len(vals)))
+    else:
+        raw = _zkernel.take(np.asarray(vals, np.float32), jbuf, 0)
     valid = have
     if extra_img is not None:
         fill_vals, fill_mask = extra_img
@@ -1053,86 +866,41 @@ def _put_rows(dst: np.ndarray, idx, src: np.ndarray) -> None:
     dst.view(vt).reshape(-1)[idx] = np.ascontiguousarray(src, dtype=dst.dtype).view(vt).reshape(-1)
 
 
-_POOL = None
+def _project_pinhole(rs: RenderScan, camera: Camera, near: float, splat: bool = False, splat_scale: float = 1.0,
+                     max_splat_radius: float = 8.0):
+    """(sel, u, v, z, r, q) of the points inside the image (float32, local point indices ``sel``).
 
-
-def _parallel(fns: list):
-    """Run callables on a small thread pool (numpy/OpenCV release the GIL in their loops); results in order."""
-    global _POOL
-    if len(fns) <= 1 or _THREADS <= 1:
-        return [f() for f in fns]
-    if _POOL is None:
-        from concurrent.futures import ThreadPoolExecutor
-
-        _POOL = ThreadPoolExecutor(_THREADS, thread_name_prefix="photoreg-render")
-    return list(_POOL.map(lambda f: f(), fns))
-
-
-_THREADS = max(1, min(4, os.cpu_count() or 1))
-
-
-def _reset_pool_after_fork() -> None:
-    global _POOL
-    _POOL = None
-
-
-if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_reset_pool_after_fork)
-_CHUNK = 1 << 20
-
-
-def _project_pinhole(rs: RenderScan, camera: Camera, near: float):
-    """(sel, u, v, z) of the points inside the image (float32, local point indices ``sel``).
-
-    OpenCV ``perspectiveTransform`` with a 4×4 matrix whose rows give ``(u z, v z, 1, z)`` returns
-    ``(u, v, 1/z)`` per point in one pass and ``inRange`` tests the image and depth bounds, in
-    chunks of 2²⁰ points. With distortion the same is done in normalized coordinates (box of the
-    undistorted image border), then the distortion is applied to the survivors.
+    Blocks outside the frustum are culled; the rest are projected (with distortion, dropping
+    points beyond its monotone radius) by one compiled pass that also computes the footprints
+    when ``splat``: bounding radii ``r = 0.75 · splat_scale · f · spacing / z`` and, with a lattice
+    basis, the footprint ellipses ``q = (qa, qb, qc)``: the image of the disk
+    ``{α eh + β ev : |(α, β)| ≤ 0.75 · splat_scale}`` under the projection's Jacobian
+    (``δᵀ S⁻¹ δ ≤ 1``, ``S = A Aᵀ + ¼ I``: the ¼ px² keeps thin ellipses ≥ ½ px wide, as in EWA
+    splatting; ellipses only from 1.5 px, below which the isotropic disk is as good), shrunk to
+    ``max_splat_radius`` when larger. ``r`` and ``q`` are None without ``splat`` (resp. a basis).
     """
+    from . import _zkernel
 
     R = camera.R
     t_loc = camera.t + R @ rs.offset
     w, h = camera.width, camera.height
     dist = camera.has_distortion
-    K = np.eye(3) if dist else camera.K
-    M = np.zeros((4, 4))
-    M[:3, :3] = K @ R
-    M[:3, 3] = K @ t_loc
-    M[2] = (0.0, 0.0, 0.0, 1.0)
-    M[3, :3] = R[2]
-    M[3, 3] = t_loc[2]
     if dist:
         box = _normalized_bounds(camera)
-        if box is None:
-            big = 1e6
-            lo_b, hi_b = (-big, -big), (big, big)
-        else:
-            lo_b, hi_b = box
-        lower = (float(lo_b[0]), float(lo_b[1]), 0.0)
-        upper = (float(hi_b[0]), float(hi_b[1]), 1.0 / near)
-    else:
-        lower = (-0.5, -0.5, 0.0)
-        upper = (float(np.nextafter(np.float32(w - 0.5), np.float32(0))),
-                 float(np.nextafter(np.float32(h - 0.5), np.float32(0))), 1.0 / near)
-    if dist:
-        nb = None if box is None else (lo_b[0], hi_b[0], lo_b[1], hi_b[1])
+        nb = None if box is None else (box[0][0], box[1][0], box[0][1], box[1][1])
+        rmax = camera.monotone_radius()
     else:
         nb = ((-0.5 - camera.cx) / camera.fx, (w - 0.5 - camera.cx) / camera.fx,
               (-0.5 - camera.cy) / camera.fy, (h - 0.5 - camera.cy) / camera.fy)
-    jobs = [(c0, min(s1, c0 + _CHUNK)) for s0, s1 in _visible_runs(rs, R, t_loc, nb, near)
-            for c0 in range(s0, s1, _CHUNK)]
-    done = _parallel([lambda a=a, b=b: _project_chunk(rs.local, a, b, M, lower, upper) for a, b in jobs])
-    sels = [d[0] for d in done if d is not None]
-    uvw = [d[1] for d in done if d is not None]
-    sel = np.concatenate(sels) if sels else np.zeros(0, np.int64)
-    o = np.concatenate(uvw) if uvw else np.zeros((0, 3), np.float32)
-    keep = o[:, 2] > 0  # 1/z == 0 (exactly on the camera plane) is rejected
-    if not keep.all():
-        sel, o = sel[keep], o[keep]
-    z = np.float32(1.0) / o[:, 2]
-    if not dist:
-        return sel, np.ascontiguousarray(o[:, 0]), np.ascontiguousarray(o[:, 1]), z
-    return _distort_selected(camera, sel, o, z, w, h)
+        rmax = math.inf
+    P = np.concatenate([R, t_loc[:, None]], axis=1)
+    runs = _visible_runs(rs, R, t_loc, nb, near)
+    basis = rs.basis if splat else None
+    return _zkernel.project(rs.local, runs, P, (camera.fx, camera.fy, camera.cx, camera.cy),
+                            np.asarray(camera.dist, np.float64) if dist else None,
+                            rmax * rmax if math.isfinite(rmax) else math.inf, w, h, near,
+                            spacing=rs.spacing if splat else None, basis=basis,
+                            kfoot=_FOOTPRINT * splat_scale, rmax_splat=max_splat_radius)
 
 
 def _visible_runs(rs: RenderScan, R, t_loc, nb, near):
@@ -1162,101 +930,6 @@ def _visible_runs(rs: RenderScan, R, t_loc, nb, near):
     b0 = np.flatnonzero(edges == 1)
     b1 = np.flatnonzero(edges == -1)
     return [(int(starts[a]), int(starts[b])) for a, b in zip(b0, b1)]
-
-
-def _project_chunk(local, c0, c1, M, lower, upper):
-    import cv2
-
-    out = cv2.perspectiveTransform(local[c0:c1].reshape(-1, 1, 3), M)
-    m = cv2.inRange(out, lower, upper).reshape(-1).view(bool)
-    sl = np.flatnonzero(m)
-    if not len(sl):
-        return None
-    return sl + c0, _take_rows(out.reshape(-1, 3), sl)
-
-
-def _distort_selected(camera: Camera, sel, o, z, w, h):
-    """Apply the distortion to normalized coordinates ``o[:, :2]`` of the selected points."""
-    xs = o[:, 0].astype(np.float64)
-    ys = o[:, 1].astype(np.float64)
-    rmax = camera.monotone_radius()
-    r2 = xs * xs + ys * ys
-    ok = r2 < rmax * rmax if math.isfinite(rmax) else np.ones(len(xs), bool)
-    k1, k2, p1, p2, k3 = camera.dist
-    sfac = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = xs * sfac + 2 * p1 * xs * ys + p2 * (r2 + 2 * xs * xs)
-    yd = ys * sfac + p1 * (r2 + 2 * ys * ys) + 2 * p2 * xs * ys
-    u = (camera.fx * xd + camera.cx).astype(np.float32)
-    v = (camera.fy * yd + camera.cy).astype(np.float32)
-    ok &= (u >= -0.5) & (u < _upper_px(w)) & (v >= -0.5) & (v < _upper_px(h))
-    keep = np.flatnonzero(ok)
-    return sel[keep], u[keep], v[keep], z[keep]
-
-
-def _upper_px(n: int) -> np.float32:
-    """Largest float32 pixel coordinate inside an image of ``n`` pixels (exclusive bound n − ½)."""
-    return np.float32(n - 0.5)
-
-
-def _footprints(rs: RenderScan, camera: Camera, sel, u, v, z, splat_scale: float, rmax: float):
-    """Footprint bounding radii (px) and, with a lattice basis, ellipse coefficients (qa, qb, qc).
-
-    Isotropic: ``r = 0.75 · splat_scale · f · spacing / z``. With a basis the footprint is the
-    image of ``{α eh + β ev : |(α, β)| ≤ 0.75 · splat_scale}`` under the projection's Jacobian
-    (an ellipse ``δᵀ S⁻¹ δ ≤ 1``, ``S = A Aᵀ + ¼ I``: the ¼ px² keeps thin ellipses ≥ ½ px wide,
-    as in EWA splatting), scaled down to ``rmax`` when larger.
-    """
-    k = _FOOTPRINT * splat_scale
-    f = 0.5 * (camera.fx + camera.fy)
-    r = rs.spacing.take(sel)
-    r *= np.float32(k * f)
-    r /= z
-    basis = rs.basis
-    if basis is None:
-        np.minimum(r, np.float32(rmax), out=r)
-        return r, None
-    eh, ev, bok = basis
-    # ellipses only where they matter (below 1.5 px a disk of the isotropic radius is as good)
-    cand = np.flatnonzero(r >= np.float32(1.5))
-    if len(cand):
-        cand = cand[bok.take(sel.take(cand))]
-    with np.errstate(divide="ignore"):
-        r2 = np.float32(1.0) / np.maximum(r * r, np.float32(1e-12))
-    qa = r2
-    qb = np.zeros_like(r)
-    qc = r2.copy()
-    if len(cand):
-        pts = sel[cand]
-        Rm = camera.R.astype(np.float32)
-        Eh = _rotate(_take_rows(eh, pts), Rm).T
-        Ev = _rotate(_take_rows(ev, pts), Rm).T
-        zc = z[cand]
-        xt = (u[cand] - np.float32(camera.cx)) * np.float32(1.0 / camera.fx)
-        yt = (v[cand] - np.float32(camera.cy)) * np.float32(1.0 / camera.fy)
-        sx = np.float32(camera.fx * k) / zc
-        sy = np.float32(camera.fy * k) / zc
-        ahx = (Eh[0] - xt * Eh[2]) * sx
-        ahy = (Eh[1] - yt * Eh[2]) * sy
-        avx = (Ev[0] - xt * Ev[2]) * sx
-        avy = (Ev[1] - yt * Ev[2]) * sy
-        S00 = ahx * ahx + avx * avx + np.float32(0.25)
-        S01 = ahx * ahy + avx * avy
-        S11 = ahy * ahy + avy * avy + np.float32(0.25)
-        half_tr = 0.5 * (S00 + S11)
-        det = S00 * S11 - S01 * S01
-        lmax = half_tr + np.sqrt(np.maximum(half_tr * half_tr - det, 0))
-        rb = np.sqrt(lmax)
-        shrink = np.minimum(np.float32(1.0), np.float32(rmax) / rb) ** 2
-        S00 *= shrink
-        S01 *= shrink
-        S11 *= shrink
-        det = np.maximum(S00 * S11 - S01 * S01, np.float32(1e-12))
-        qa[cand] = S11 / det
-        qb[cand] = -2.0 * S01 / det
-        qc[cand] = S00 / det
-        r[cand] = np.minimum(rb, np.float32(rmax))
-    np.minimum(r, np.float32(rmax), out=r)
-    return r, (qa, qb, qc)
 
 
 def _empty_render(width, height, camera, kind, rs, colour, station=None, stats=None) -> Render:
@@ -1296,7 +969,7 @@ def render_pinhole(scan, camera: Camera, *, attribute="intensity", normalize="pe
     stats: dict = {"points": rs.n}
     if progress is not None:
         progress(0, 4, "project")
-    sel, u, v, z = _project_pinhole(rs, camera, near)
+    sel, u, v, z, r, q = _project_pinhole(rs, camera, near, splat, splat_scale, max_splat_radius)
     stats["in_view"] = int(len(sel))
     t1 = time.perf_counter()
     if not len(sel):
@@ -1304,10 +977,7 @@ def render_pinhole(scan, camera: Camera, *, attribute="intensity", normalize="pe
                     "empty render", camera.name, rs.n)
         stats["time_s"] = time.perf_counter() - t0
         return _empty_render(w, h, camera, "pinhole", rs, colour, stats=stats)
-    r = q = None
-    if splat:
-        r, q = _footprints(rs, camera, sel, u, v, z, splat_scale, max_splat_radius)
-    t2 = time.perf_counter()
+    t2 = t1  # footprints come with the projection
     mesh_fill = None
     if mesh is not None:
         zm, hit = _mesh_depth(mesh, rs, camera)
@@ -1325,13 +995,14 @@ def render_pinhole(scan, camera: Camera, *, attribute="intensity", normalize="pe
             q = tuple(a[keep] for a in q)
     if progress is not None:
         progress(1, 4, "z-buffer")
-    kb, n_samples = _zbuffer(u, v, z, r, w, h, depth_tolerance, q=q)
+    rows, n_samples = _zbuffer(u, v, z, r, w, h, depth_tolerance, q=q)
     stats["samples"] = int(n_samples)
     if r is not None:
-        kb = _reselect_nearest(kb, u, v, z, r, w, h, max(depth_tolerance, 1e-4))
+        jbuf, depth, rad = _reselect_nearest(rows, u, v, z, r, sel, w, h, max(depth_tolerance, 1e-4))
+    else:
+        jbuf, depth, rad = _decode(rows, z, r, sel)
+    del rows
     t3 = time.perf_counter()
-    jbuf, depth, rad = _decode(kb, z, r, sel)
-    del kb
     if progress is not None:
         progress(2, 4, "visibility")
     if mesh is not None:
@@ -1586,9 +1257,9 @@ def render_panorama(scan, *, station=None, width: int | None = None, height: int
         r = rs.spacing[sel] * np.float32(_FOOTPRINT * splat_scale * pxr) / rr
         r /= np.sqrt(np.maximum(np.cos(el), np.float32(0.2)))
         np.minimum(r, np.float32(max_splat_radius), out=r)
-    kb, n_samples = _zbuffer(u, v, rr, r, width, height, depth_tolerance, wrap=True)
-    jbuf, depth, rad = _decode(kb, rr, r, sel)
-    del kb
+    rows, n_samples = _zbuffer(u, v, rr, r, width, height, depth_tolerance, wrap=True)
+    jbuf, depth, rad = _decode(rows, rr, r, sel)
+    del rows
     stats: dict = {"points": rs.n, "in_view": int(len(sel)), "samples": int(n_samples)}
     if occlusion:
         R_occ = _auto_occlusion_radius(rad, jbuf)

@@ -23,6 +23,14 @@ def _find_shared() -> Path:
 SHARED_DATA = _find_shared()
 
 
+def pytest_configure(config):
+    """Compile the renderer's kernels once, before any xdist workers start (they load the cache)."""
+    if not hasattr(config, "workerinput"):
+        from photoreg._zkernel import warm_up
+
+        warm_up()
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     if not SHARED_DATA.is_dir():

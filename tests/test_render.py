@@ -484,3 +484,46 @@ def test_cli_render(tmp_path):
     assert main(["-q", "render", str(tmp_path / "s.ply"), "--camera", str(tmp_path / "gt.json"),
                  "--out", str(tmp_path / "o2")]) == 2
     assert main(["-q", "render", str(tmp_path / "s.ply"), "--grid", "--out", str(tmp_path / "o3")]) == 2
+
+
+def test_compiled_zbuffer_matches_brute_force_and_is_thread_safe(grotto):
+    """The compiled kernels: each pixel keeps min (z_eff, row) over the footprint samples that cover
+    it (checked against a brute-force loop in numpy), and renders from several threads at once
+    (the pipeline's thread pools) equal the serial render."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from photoreg import render as R
+
+    rng = np.random.default_rng(3)
+    w, h, n = 64, 48, 1500
+    u = rng.uniform(-0.5, w - 0.51, n).astype(np.float32)
+    v = rng.uniform(-0.5, h - 0.51, n).astype(np.float32)
+    z = rng.uniform(1.0, 1.2, n).astype(np.float32)
+    r = rng.choice([0.5, 1.2, 2.6, 4.0], n).astype(np.float32)
+    rows, ns = R._zbuffer(u, v, z, r, w, h, 0.01)
+    best = np.full(w * h, np.inf)
+    ref = np.full(w * h, n)
+    count = 0
+    for i in range(n):
+        cx, cy = min(int(u[i] + 0.5), w - 1), min(int(v[i] + 0.5), h - 1)
+        reach = int(math.ceil(r[i])) if r[i] >= 1 else 0
+        for dy in range(-reach, reach + 1):
+            for dx in range(-reach, reach + 1):
+                d2 = dx * dx + dy * dy
+                x, y = cx + dx, cy + dy
+                if d2 > r[i] ** 2 and d2 > 0 or not (0 <= x < w and 0 <= y < h):
+                    continue
+                ze = z[i] * (np.float32(1) + np.float32(0.01) / (r[i] + np.float32(0.5)) ** 2 * np.float32(d2))
+                count += 1
+                p = y * w + x
+                if (ze, i) < (best[p], ref[p]):
+                    best[p], ref[p] = ze, i
+    assert ns == count
+    assert np.array_equal(rows, ref)
+
+    scene = grotto
+    cams = [c.scaled(s) for c in scene.cameras for s in (1.0, 1.5)]
+    serial = [render_pinhole(scene.scan, c).index for c in cams]
+    with ThreadPoolExecutor(4) as pool:
+        parallel = list(pool.map(lambda c: render_pinhole(scene.scan, c).index, cams))
+    assert all(np.array_equal(a, b) for a, b in zip(serial, parallel))

@@ -12,13 +12,19 @@ float32 copy, spacing and footprint basis, cached per scan) is timed separately.
     .venv/bin/python tools/bench_render.py            # 10 M points, 3072 × 2048
     .venv/bin/python tools/bench_render.py --quick    # 1 M points, 972 × 648 (same points per pixel)
 
-Last line: ``render: ours <x> s, open3d <y> s, ratio <y/x>`` (best of ``--repeat`` runs each).
+Both are timed in wall-clock and in process CPU time (best of ``--repeat`` interleaved runs each).
+Our kernels run on ``--threads`` threads (default: all cores); Open3D's projection is single-threaded
+here. On a loaded machine the CPU-time ratio is the steadier figure.
+
+Last lines: ``render (cpu): ours <x> s, open3d <y> s, ratio <y/x>`` and
+``render: ours <x> s, open3d <y> s, ratio <y/x>`` (wall).
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -106,7 +112,12 @@ def main(argv=None) -> int:
     ap.add_argument("--size", default=None, help="image WxH (default 3072x2048; --quick: 972x648)")
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--png", type=Path, default=None, help="write the render here (PNG)")
+    ap.add_argument("--threads", type=int, default=None, help="threads for our compiled kernels (default: all)")
     args = ap.parse_args(argv)
+    if args.threads:
+        import numba
+
+        numba.set_num_threads(args.threads)
     n = args.points or (1_000_000 if args.quick else 10_000_000)
     from photoreg.render import prepare_scan, render_pinhole
 
@@ -122,23 +133,26 @@ def main(argv=None) -> int:
     t_prep = time.perf_counter() - t0
     print(f"prepare (once per scan: local float32, spacing, footprint basis): {t_prep:.2f} s", flush=True)
     base_fn = Open3DBaseline(scan, cam, rs.offset)
-    ours = base = math.inf
+    render_pinhole(scan, cam)  # compiled kernels load from their cache (or compile) once
+    ours = base = ours_cpu = base_cpu = math.inf
     rend = depth = None
     for _ in range(args.repeat):  # interleaved, best of each: the machine's load hits both alike
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         r = render_pinhole(scan, cam)
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        ours_cpu = min(ours_cpu, dc)
         if dt < ours:
             ours, rend = dt, r
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         d = base_fn()
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        base_cpu = min(base_cpu, dc)
         if dt < base:
             base, depth = dt, d
     st = rend.stats
     print(f"ours: {ours:.3f} s; {st['in_view']:,} points in view, {st['samples']:,} samples, coverage "
           f"{st['coverage']:.3f}, filled {st.get('filled_pixels', 0):,}, occluded {st.get('occluded_pixels', 0):,}; "
-          f"project {st['t_project']:.3f} footprint {st['t_radius']:.3f} z-buffer {st['t_zbuffer']:.3f} "
+          f"project+footprint {st['t_project']:.3f} z-buffer {st['t_zbuffer']:.3f} "
           f"visibility {st['t_visibility']:.3f} image {st['t_image']:.3f}", flush=True)
     cov_o3d = float((depth > 0).mean())
     both = (depth > 0) & rend.mask
@@ -150,6 +164,10 @@ def main(argv=None) -> int:
 
         args.png.parent.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(args.png), rend.image_u8)
+    import numba
+
+    print(f"threads: ours {numba.get_num_threads()}; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    print(f"render (cpu): ours {ours_cpu:.3f} s, open3d {base_cpu:.3f} s, ratio {base_cpu / ours_cpu:.2f}")
     print(f"render: ours {ours:.3f} s, open3d {base:.3f} s, ratio {base / ours:.2f}")
     return 0
 
