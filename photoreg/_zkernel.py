@@ -138,61 +138,59 @@ def _splat_bands(u, v, z, r, qa, qb, qc, has_r, has_q, tol, width, height, wrap,
 
 @njit(cache=True, parallel=True, nogil=True)
 def _reselect_rows(rows, u, v, z, r, sel, n, width, height, tol, R, jout, dout, rout):
-    npx = width * height
-    # the shown sample's position, depth and cover radius, per pixel (dense stencil reads below)
-    pu = np.empty(npx, np.float32)
-    pv = np.empty(npx, np.float32)
-    pz = np.empty(npx, np.float32)
-    pc = np.empty(npx, np.float32)
+    # the shown sample's position, depth and cover radius per pixel, packed (one cache line per
+    # neighbour) in a frame padded by R (sentinels never win): the stencil below has no bounds tests
+    W = width + 2 * R
+    H = height + 2 * R
+    pk = np.empty((H * W, 4), np.float32)
     c75 = np.float32(0.75)
-    for p in prange(npx):
-        c = rows[p]
-        if c < n:
-            pu[p] = u[c]
-            pv[p] = v[c]
-            pz[p] = z[c]
-            pc[p] = (r[c] + c75) ** 2
-        else:
-            pu[p] = np.float32(1e9)
-            pv[p] = np.float32(1e9)
-            pz[p] = np.float32(np.inf)
-            pc[p] = np.float32(0.0)
+    far = np.float32(1e9)
+    for yp in prange(H):
+        y = yp - R
+        for xp in range(W):
+            x = xp - R
+            q = yp * W + xp
+            c = n
+            if 0 <= y < height and 0 <= x < width:
+                c = rows[y * width + x]
+            if c < n:
+                pk[q, 0] = u[c]
+                pk[q, 1] = v[c]
+                pk[q, 2] = z[c]
+                pk[q, 3] = (r[c] + c75) ** 2
+            else:
+                pk[q, 0] = far
+                pk[q, 1] = far
+                pk[q, 2] = np.float32(np.inf)
+                pk[q, 3] = np.float32(0.0)
     lo_f = np.float32(1.0 - tol)
     hi_f = np.float32(1.0 + tol)
     for y in prange(height):
         fy = np.float32(y)
         for x in range(width):
             p = y * width + x
-            c0 = rows[p]
-            if c0 >= n:
+            if rows[p] >= n:
                 jout[p] = -1
                 dout[p] = np.float32(np.inf)
                 rout[p] = np.float32(0.0)
                 continue
             fx = np.float32(x)
-            best = p
-            bd = (pu[p] - fx) ** 2 + (pv[p] - fy) ** 2
-            zc = pz[p]
-            lo = zc * lo_f
-            hi = zc * hi_f
+            q0 = (y + R) * W + x + R
+            best = q0
+            bd = (pk[q0, 0] - fx) ** 2 + (pk[q0, 1] - fy) ** 2
+            lo = pk[q0, 2] * lo_f
+            hi = pk[q0, 2] * hi_f
             for dy in range(-R, R + 1):
-                yy = y + dy
-                if yy < 0 or yy >= height:
-                    continue
+                base = q0 + dy * W
                 for dx in range(-R, R + 1):
-                    if dx == 0 and dy == 0:
-                        continue
-                    xx = x + dx
-                    if xx < 0 or xx >= width:
-                        continue
-                    q = yy * width + xx
-                    d = (pu[q] - fx) ** 2 + (pv[q] - fy) ** 2
-                    if d < bd and d <= pc[q]:
-                        zz = pz[q]
-                        if zz >= lo and zz <= hi:
-                            best = q
-                            bd = d
-            c = rows[best]
+                    q = base + dx
+                    d = (pk[q, 0] - fx) ** 2 + (pk[q, 1] - fy) ** 2
+                    if d < bd and d <= pk[q, 3] and pk[q, 2] >= lo and pk[q, 2] <= hi:
+                        best = q
+                        bd = d
+            by = best // W - R
+            bx = best - (best // W) * W - R
+            c = rows[by * width + bx]
             jout[p] = sel[c]
             dout[p] = z[c]
             rout[p] = r[c]

@@ -217,9 +217,9 @@ class RenderScan:
     # ------------------------------------------------------------------ helpers
     def original_index(self, j: np.ndarray) -> np.ndarray:
         """Scan indices of local point indices ``j`` (−1 kept)."""
-        j = np.asarray(j).astype(np.int64, copy=False)
+        j = np.asarray(j)
         if self.ids is None:
-            return j
+            return j.astype(np.int64, copy=False)
         from . import _zkernel
 
         return _zkernel.take(self.ids, j, -1)
@@ -554,7 +554,7 @@ def normalize_intensity(values, method="percentile", mask=None, *, lo: float = 1
         if v.ndim not in (2, 3) or (v.ndim == 3 and not colour):
             raise InputError(f"CLAHE needs a 2-D image, got values of shape {v.shape}", field="normalize")
         return _clahe(v, m, lo, hi, clip_limit, tiles)
-    step = max(1, int(m.size) // 2_000_000)
+    step = max(1, int(np.count_nonzero(m)) // 400_000)  # the mapping is estimated on ≈ 400 k values
     mf = m.reshape(-1)
     vf = v.reshape(len(mf), -1) if colour else v.reshape(-1)
     flat = (vf[::step][mf[::step]] if step > 1 else vf[mf]).reshape(-1)  # (K,) or (K·3,): a subsample
