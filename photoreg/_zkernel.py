@@ -38,7 +38,7 @@ def _splat_point(i, cx, cy, z, r, qa, qb, qc, has_r, has_q, tol32, width, y0, y1
     if has_r:
         ri = r[i]
         if ri >= one:
-            reach = int(math.ceil(ri))
+            reach = int(ri)  # the largest integer offset with δ² ≤ r²
     if reach == 0:
         if cy < y0 or cy >= y1:
             return 0
@@ -60,12 +60,15 @@ def _splat_point(i, cx, cy, z, r, qa, qb, qc, has_r, has_q, tol32, width, y0, y1
     for dy in range(max(-reach, y0 - cy), min(reach, y1 - 1 - cy) + 1):
         yy = cy + dy
         # the row's span of the disk (and of the ellipse), widened by a pixel: exact tests follow
-        lim = r2 - np.float32(dy * dy)
-        if lim < 0 and dy != 0:
-            continue
-        span = np.sqrt(max(lim, np.float32(0.0)))
-        x0 = -min(reach, int(span) + 1)
-        x1 = min(reach, int(span) + 1)
+        x0 = -reach
+        x1 = reach
+        if reach >= 2:
+            lim = r2 - np.float32(dy * dy)
+            if lim < 0 and dy != 0:
+                continue
+            span = int(np.sqrt(max(lim, np.float32(0.0)))) + 1
+            x0 = -min(reach, span)
+            x1 = min(reach, span)
         if ellipse and dy != 0:
             bq = qbi * dy
             disc = bq * bq - 4.0 * qai * (qci * dy * dy - 1.0)
@@ -121,7 +124,7 @@ def _splat_bands(u, v, z, r, qa, qb, qc, has_r, has_q, tol, width, height, wrap,
             if has_r:
                 ri = r[i]
                 if ri >= one:
-                    reach = int(math.ceil(ri))
+                    reach = int(ri)
             cy = min(int(v[i] + np.float32(0.5)), height - 1)
             if cy + reach < y0 or cy - reach >= y1:
                 continue
