@@ -16,7 +16,13 @@ searches near the propagated position for a match of higher precision; RANSAC re
 * Cross-modal preprocessing (``preprocess``): ``equalize`` (histogram equalization over the
   valid pixels), ``clahe``, ``gradient`` (gradient magnitude normalized by its local mean: insensitive to
   contrast reversals and to the radiometric transfer between laser intensity and photo). NCC can run on
-  the raw grey values or on gradient magnitudes (``ncc_preprocess``).
+  the raw grey values, on gradient magnitudes or on high-passed grey values (``ncc_preprocess``:
+  ``highpass`` subtracts a Gaussian blur of σ = ``ncc_highpass_sigma``, so the photo's shading and the
+  scanner's incidence falloff, slow differences that otherwise dominate a template's variance, drop out).
+* Guided matching can check each match forward–backward (``ncc_backward_px``): B's template at the match,
+  searched back in A, must land within that distance of the start. Cross-modal matches that fail it are
+  located by neither image alone (measured on the synthetic grotto at the true pose: they carry most of
+  the > 1 px errors).
 * Masks (``True`` = valid pixel, e.g. the render's ``mask``) keep features and templates off
   invalid pixels; invalid pixels are filled smoothly (push–pull) first so that their borders do not create
   edges.
@@ -80,7 +86,7 @@ _PREPROCESS = ("none", "equalize", "clahe", "gradient")
 _VERIFY = ("fundamental", "homography", "none")
 _RANSAC = ("magsac", "ransac", "usac_default", "usac_accurate", "lmeds")
 _MATCHER = ("flann", "bf")
-_NCC_PRE = ("none", "gradient")
+_NCC_PRE = ("none", "gradient", "highpass")
 _WARP = ("local", "similarity", "global", "none")
 
 
@@ -124,12 +130,19 @@ class MatchConfig:
     #: median over all seeds ("global"), or none
     ncc_warp: Literal["local", "similarity", "global", "none"] = "local"
     ncc_warp_neighbors: int = 12
-    #: correlate grey values or gradient magnitudes (cross-modal)
-    ncc_preprocess: Literal["none", "gradient"] = "none"
+    #: correlate grey values, gradient magnitudes, or high-passed grey values (grey minus its Gaussian blur of
+    #: ``ncc_highpass_sigma``: removes shading and other slow radiometric differences between the images)
+    ncc_preprocess: Literal["none", "gradient", "highpass"] = "none"
+    ncc_highpass_sigma: float = 4.0
     #: templates with a grey-value standard deviation below this (0..255 scale) are not matched
     ncc_min_std: float = 2.0
     #: minimum fraction of valid (unmasked) pixels in the template and in B's window at the peak
     ncc_min_valid: float = 0.8
+    #: guided matching: minimum distance (A pixels) between the corners searched (0: ¾ of the template half-size)
+    guided_spacing_px: float = 0.0
+    #: guided matching: forward–backward check — B's template at the match is searched back in A and the match is
+    #: dropped when it lands more than this many A pixels from where it started (0: no check)
+    ncc_backward_px: float = 0.0
     #: NCC passes: the second re-centres the window on the sub-pixel peak and fits again
     ncc_iterations: int = 2
     #: least-squares matching after NCC: affine shape + linear radiometry per patch (higher precision)
@@ -181,6 +194,11 @@ class MatchConfig:
                               field="match.ransac_threshold")
         if self.ncc_iterations < 1:
             raise ConfigError("ncc_iterations must be ≥ 1", field="match.ncc_iterations")
+        if not self.ncc_highpass_sigma > 0:
+            raise ConfigError(f"ncc_highpass_sigma must be > 0, got {self.ncc_highpass_sigma}",
+                              field="match.ncc_highpass_sigma")
+        if not (self.ncc_backward_px >= 0 and self.guided_spacing_px >= 0):
+            raise ConfigError("ncc_backward_px and guided_spacing_px must be ≥ 0", field="match.ncc_backward_px")
 
     def replace(self, **changes) -> MatchConfig:
         return dataclasses.replace(self, **changes)
@@ -193,12 +211,20 @@ class MatchConfig:
         31 px NCC templates, a coarser SIFT level (top ≥ 300 px: the render's splats make it blurrier than
         the photo), lower SIFT contrast threshold, F with a 2 px threshold (render resampling).
         ``render_guided``: for :func:`guided_match` with a render template (no LSM: it fits the splats).
+        ``render_locate``: guided photo→render matching at a good pose (locate_photo's refinement rounds):
+        41 px templates (≈ 9 scan points across at ≈ 4.5 px per point), NCC on high-passed grey (σ 4 px),
+        corners every 7.5 px, forward–backward check at 0.3 px. Synthetic grotto at the true pose
+        (tests/test_resection.py oracle, 12 photos, 2 seeds): RMSE 0.92 → 0.43 px, pose error unchanged or
+        smaller, with the edge clearance of locate_photo (see the issue-5 note).
         ``planar``: homography."""
         presets = {
             "photo": {},
             "render": {"preprocess": "clahe", "ransac_threshold": 2.0, "ratio": 0.9, "ncc_template": 31,
                        "min_top_size": 300, "contrast_threshold": 0.02},
             "render_guided": {"preprocess": "clahe", "ransac_threshold": 2.0, "ncc_min": 0.5, "lsm": False},
+            "render_locate": {"preprocess": "clahe", "ransac_threshold": 2.0, "ncc_min": 0.5, "lsm": False,
+                              "ncc_template": 41, "ncc_preprocess": "highpass", "ncc_highpass_sigma": 4.0,
+                              "ncc_backward_px": 0.3, "guided_spacing_px": 7.5},
             "planar": {"verify": "homography", "ransac_threshold": 1.5},
         }
         if name not in presets:
@@ -383,6 +409,12 @@ def _gradient_magnitude(g: np.ndarray, sigma: float = 1.0) -> np.ndarray:
     return cv2.magnitude(gx, gy)
 
 
+def _highpass(g: np.ndarray, sigma: float) -> np.ndarray:
+    """``g`` minus its Gaussian blur (σ = ``sigma`` px): keeps texture, drops shading."""
+    g = g.astype(np.float32)
+    return (g - cv2.GaussianBlur(g, (0, 0), float(sigma), borderType=cv2.BORDER_REFLECT)).astype(np.float32)
+
+
 def preprocess_image(gray, method: str = "none", mask=None, *, clahe_clip: float = 3.0,
                      clahe_tiles: int = 8) -> np.ndarray:
     """Radiometric normalization of a grey image for matching (uint8 out).
@@ -528,17 +560,18 @@ def _sample_tiles(img: np.ndarray, centers: np.ndarray, maps: np.ndarray, half: 
     """Sample (N, S, S) tiles ``img[c + M·d]`` for offsets d ∈ [−half, half]², bilinear."""
     n = len(centers)
     s = 2 * half + 1
-    d = np.arange(-half, half + 1, dtype=np.float64)
+    d = np.arange(-half, half + 1, dtype=np.float32)
     dx, dy = np.meshgrid(d, d)  # (S,S): dx along columns
     out = np.empty((n, s, s), np.float32)
     chunk = max(1, 30000 // s)
     for i0 in range(0, n, chunk):
-        c = centers[i0:i0 + chunk]
-        M = maps[i0:i0 + chunk]
+        # float32 throughout: cv2.remap takes float32 maps (and interpolates at 1/32 px) anyway
+        c = np.asarray(centers[i0:i0 + chunk], np.float32)
+        M = np.asarray(maps[i0:i0 + chunk], np.float32)
         mx = c[:, 0, None, None] + M[:, 0, 0, None, None] * dx + M[:, 0, 1, None, None] * dy
         my = c[:, 1, None, None] + M[:, 1, 0, None, None] * dx + M[:, 1, 1, None, None] * dy
         k = len(c)
-        tiles = cv2.remap(img, mx.reshape(k * s, s).astype(np.float32), my.reshape(k * s, s).astype(np.float32),
+        tiles = cv2.remap(img, mx.reshape(k * s, s), my.reshape(k * s, s),
                           cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=border_value)
         out[i0:i0 + k] = tiles.reshape(k, s, s)
     return out
@@ -774,11 +807,13 @@ def _lsm_refine(tmpl_img: np.ndarray, pyr_b: list[np.ndarray], pts_a: np.ndarray
     return c, M, zncc, sigma, ok
 
 
-def _prep_ncc_image(gray_f: np.ndarray, mask, mode: str) -> np.ndarray:
+def _prep_ncc_image(gray_f: np.ndarray, mask, mode: str, highpass_sigma: float = 4.0) -> np.ndarray:
     """Float32 image on a 0..255 scale for NCC (filled where masked)."""
     g = _fill_invalid(gray_f.astype(np.float32) * 255.0, mask)
     if mode == "gradient":
         g = _gradient_magnitude(g, 1.0)
+    elif mode == "highpass":
+        g = _highpass(g, highpass_sigma)
     return g.astype(np.float32)
 
 
@@ -919,6 +954,8 @@ class _Prepared:
         if need_ncc:
             if config.ncc_preprocess == "gradient":
                 self.ncc_pyr = [_gradient_magnitude(p, 1.0) for p in self.pyr]
+            elif config.ncc_preprocess == "highpass":
+                self.ncc_pyr = [_highpass(p, config.ncc_highpass_sigma) for p in self.pyr]
             else:
                 self.ncc_pyr = self.pyr
             self.ncc_mask = None if self.mask is None else self.mask.astype(np.float32)
@@ -1127,8 +1164,9 @@ def guided_match(img_a, img_b, pred_b_from_a, *, search_radius_px: float, pts_a=
     _report(progress, 1, nstep, "predicting positions")
     if callable(pred_b_from_a):
         if pts_a is None:
+            spacing = cfg.guided_spacing_px if cfg.guided_spacing_px > 0 else max(3.0, half * 0.75)
             pts = _detect_corners(pa.ncc_pyr[0] if cfg.ncc_preprocess == "none" else pa.pyr[0], pa.mpyr[0],
-                                  max_points, max(3.0, half * 0.75))
+                                  max_points, spacing)
         else:
             pts = np.asarray(pts_a, np.float64).reshape(-1, 2)
         stats["points_a"] = len(pts)
@@ -1180,17 +1218,39 @@ def guided_match(img_a, img_b, pred_b_from_a, *, search_radius_px: float, pts_a=
                  ncc_window_invalid=int((r.why == 2).sum()), ncc_border_peak=int((r.why == 3).sum()),
                  ncc_weak=int((r.why == 4).sum()), ncc_ambiguous=int((r.ok & amb).sum()), ncc_kept=int(keep.sum()),
                  t_ncc=time.perf_counter() - t)
-    p_a, p_b, scores = pts[keep], r.pts_b[keep], r.score[keep]
+    p_a, p_b, scores, maps = pts[keep], r.pts_b[keep], r.score[keep], maps[keep]
+    if cfg.ncc_backward_px > 0 and len(p_a):
+        t = time.perf_counter()
+        back = _backward_check(pa, pb, p_a, p_b, maps, half, cfg)
+        stats.update(backward_dropped=int((~back).sum()), t_backward=time.perf_counter() - t)
+        p_a, p_b, scores, maps = p_a[back], p_b[back], scores[back], maps[back]
     ratios = np.full(len(p_a), np.nan)
     if cfg.lsm and len(p_a):
         t = time.perf_counter()
-        p_b, p_a, scores, ratios, lstats = _apply_lsm(pa, pb, p_a, p_b, maps[keep], scores, ratios, cfg)
+        p_b, p_a, scores, ratios, lstats = _apply_lsm(pa, pb, p_a, p_b, maps, scores, ratios, cfg)
         stats.update(lstats, t_lsm=time.perf_counter() - t)
     if len(p_a) < cfg.min_matches:
         return Matches.empty(f"only {len(p_a)} guided NCC matches (of {len(pts)} predicted points; ncc_min="
                              f"{cfg.ncc_min}); widen search_radius_px or try ncc_preprocess='gradient'", stats)
     _report(progress, 3, nstep, "geometric verification")
     return _finish(p_a, p_b, scores, ratios, cfg, stats, t0, progress, nstep)
+
+
+def _backward_check(pa: _Prepared, pb: _Prepared, p_a, p_b, maps, half: int, cfg: MatchConfig) -> np.ndarray:
+    """Forward–backward consistency: B's template at ``p_b`` searched in A near ``p_a`` must come back to ``p_a``.
+
+    A match whose two directions disagree is not located by the images alone (cross-modal differences, a
+    template straddling a depth edge, repeated texture): its position is a compromise of the template's
+    contents. Returns a boolean mask of the matches within ``cfg.ncc_backward_px`` (A pixels) of their start.
+    """
+    with np.errstate(all="ignore"):
+        inv = np.linalg.inv(maps)
+    bmask = pb.ncc_mask if pb.mask is not None else None
+    r = _ncc_search(pb.ncc_pyr[0], bmask, pa.ncc_pyr, pa.ncc_mpyr, p_b, p_a, inv, half, 2, min_std=0.0,
+                    min_valid=cfg.ncc_min_valid, iterations=cfg.ncc_iterations)
+    d = np.linalg.norm(r.pts_b - p_a, axis=1)
+    with np.errstate(invalid="ignore"):
+        return r.ok & (d <= cfg.ncc_backward_px)
 
 
 def match_candidates(img_a, candidates, *, mask_a=None, config: MatchConfig | None = None,

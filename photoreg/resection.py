@@ -57,6 +57,7 @@ __all__ = [
     "ResectionConfig",
     "Resection",
     "LocateConfig",
+    "edge_distance",
     "dlt",
     "planarity",
     "resect",
@@ -1034,9 +1035,13 @@ class LocateConfig:
 
     resection: ResectionConfig = field(default_factory=lambda: ResectionConfig(threshold_px=3.0))
     match: object = None  # MatchConfig of the SIFT rounds (None: preset "render", verification left to resection)
-    guided_match: object = None  # MatchConfig of the guided rounds (None: preset "render_guided", no verification)
+    guided_match: object = None  # MatchConfig of the guided rounds (None: preset "render_locate", no verification)
     guided_radius_px: float = 4.0  # NCC search radius of the guided rounds (grown with the last pose change)
     guided_points: int = 3000
+    #: guided rounds drop matches whose render pixel lies closer than this (px) to a depth discontinuity or to the
+    #: edge of the scan's coverage (their templates straddle two surfaces: the render's silhouettes are only as
+    #: good as its splats, and the surfaces' parallax moves with the pose); None: half the guided template; 0: off
+    edge_clearance_px: float | None = None
     max_rounds: int = 8
     stop_motion_px: float = 0.05  # stop when the last pose change moves the inliers' projections less than this
     attribute: str = "intensity"
@@ -1149,6 +1154,26 @@ def _seed_from_panoramas(gray, scan, stations, intrinsics, cfg: LocateConfig, pr
     return cam, tried
 
 
+_EDGE_REL = 0.03  # relative depth jump between neighbouring render pixels that makes a depth discontinuity
+
+
+def edge_distance(render) -> np.ndarray:
+    """(H, W) float32: distance (px) of each pixel of ``render`` to the nearest depth discontinuity or empty pixel.
+
+    A pixel is on a discontinuity when a neighbour (3×3) is nearer or farther by more than 3 % of its depth.
+    """
+    import cv2
+
+    d = np.where(render.mask, render.depth, np.nan).astype(np.float32)
+    fin = np.isfinite(d)
+    k = np.ones((3, 3), np.uint8)
+    mx = cv2.dilate(np.where(fin, d, np.float32(0)), k, borderType=cv2.BORDER_REPLICATE)
+    mn = cv2.erode(np.where(fin, d, np.float32(np.inf)), k, borderType=cv2.BORDER_REPLICATE)
+    with np.errstate(invalid="ignore"):
+        edge = ~fin | (mx > d * np.float32(1 + _EDGE_REL)) | (mn < d * np.float32(1 - _EDGE_REL))
+    return cv2.distanceTransform((~edge).astype(np.uint8), cv2.DIST_L2, 3)
+
+
 def _pixel_motion(a: Camera, b: Camera, X) -> float:
     ua, ub = a.project(X), b.project(X)
     d = np.linalg.norm(ua - ub, axis=1)
@@ -1168,7 +1193,8 @@ def locate_photo(photo, scan, *, init: Camera | None = None, intrinsics: Camera 
     most verified inliers wins). ``intrinsics`` gives known/approximate intrinsics when ``init``
     does not (else they are estimated). Then each round renders the scan (``mesh``: visibility from
     the mesh) from the current camera, matches the photo to it (SIFT in the first round, NCC
-    guided by the current pose afterwards), turns the matched render pixels into 3D points and
+    guided by the current pose afterwards: preset ``render_locate``, matches closer than
+    ``edge_clearance_px`` to a depth edge of the render dropped), turns the matched render pixels into 3D points and
     resects. It stops when a guided round moves the inliers' projections by less than
     ``stop_motion_px`` (90th percentile). The returned :class:`Resection` has ``report["locate"]``
     with the rounds.
@@ -1221,7 +1247,7 @@ def locate_photo(photo, scan, *, init: Camera | None = None, intrinsics: Camera 
         cam = intrinsics.with_pose(cam.R, cam.t)
     known = init is not None or intrinsics is not None
     mcfg = cfg.match if cfg.match is not None else MatchConfig.preset("render", verify="none")
-    gcfg = cfg.guided_match if cfg.guided_match is not None else MatchConfig.preset("render_guided", verify="none")
+    gcfg = cfg.guided_match if cfg.guided_match is not None else MatchConfig.preset("render_locate", verify="none")
     result = None
     radius = max(cfg.guided_radius_px, 2.0)
     sift_next = True
@@ -1235,6 +1261,7 @@ def locate_photo(photo, scan, *, init: Camera | None = None, intrinsics: Camera 
                                     "from the current pose estimate; give a closer initial pose")
         rimg = render.image_u8
         kind = "sift" if sift_next else "guided"
+        edge_dropped = 0
         if sift_next:
             m = match_images(gray, rimg, mask_b=render.mask, config=mcfg)
         else:
@@ -1243,10 +1270,19 @@ def locate_photo(photo, scan, *, init: Camera | None = None, intrinsics: Camera 
             if len(m) < 3 * cfg.resection.min_inliers:  # guidance failed: back to SIFT
                 kind = f"sift (guided gave {len(m)})"
                 m = match_images(gray, rimg, mask_b=render.mask, config=mcfg)
+            elif cfg.edge_clearance_px != 0:
+                clear = gcfg.ncc_template // 2 if cfg.edge_clearance_px is None else cfg.edge_clearance_px
+                ij = np.round(m.pts_b).astype(np.int64)
+                ij[:, 0] = np.clip(ij[:, 0], 0, render.width - 1)
+                ij[:, 1] = np.clip(ij[:, 1], 0, render.height - 1)
+                away = edge_distance(render)[ij[:, 1], ij[:, 0]] >= clear
+                if away.sum() >= 3 * cfg.resection.min_inliers:
+                    edge_dropped = int((~away).sum())
+                    m = m.subset(away)
         X = render.surface_points(m.pts_b)
         ok = np.isfinite(X).all(axis=1)
         entry = {"round": rnd + 1, "matching": kind, "matches": len(m), "with_3d": int(ok.sum()),
-                 "match_reason": m.reason}
+                 "match_reason": m.reason, "near_depth_edges": edge_dropped}
         try:
             r = resect(m.pts_a[ok], X[ok], (W, H), camera=cam if (known or rnd > 0 or result is not None) else None,
                        config=cfg.resection)

@@ -25,6 +25,7 @@ from photoreg.resection import (
     ResectionConfig,
     _Problem,
     dlt,
+    edge_distance,
     locate_photo,
     overlay_image,
     planarity,
@@ -322,8 +323,11 @@ def _oracle(scene, i: int) -> Camera:
 
     gt = scene.cameras[i]
     rr = render_pinhole(scene.scan, gt)
-    m = guided_match(scene.photos[i], rr.image_u8, lambda p: p, search_radius_px=4, mask_b=rr.mask,
-                     config=MatchConfig.preset("render_guided", verify="none"), max_points=CALIBRATED.guided_points)
+    cfg = MatchConfig.preset("render_locate", verify="none")  # locate_photo's guided rounds, edge clearance too
+    m = guided_match(scene.photos[i], rr.image_u8, lambda p: p, search_radius_px=4, mask_b=rr.mask, config=cfg,
+                     max_points=CALIBRATED.guided_points)
+    ij = np.clip(np.round(m.pts_b).astype(np.int64), 0, [rr.width - 1, rr.height - 1])
+    m = m.subset(edge_distance(rr)[ij[:, 1], ij[:, 0]] >= cfg.ncc_template // 2)
     X = rr.surface_points(m.pts_b)
     ok = np.isfinite(X).all(axis=1)
     return resect(m.pts_a[ok], X[ok], gt.size, camera=gt, config=CALIBRATED.resection).camera
@@ -340,11 +344,12 @@ def test_locate_photo_from_a_pose_10_degrees_30_cm_off(grotto):
     # the loop reaches the fixed point of the matcher: the pose supported by matches rendered at the true pose
     dr_o, dc_o = r.camera.pose_error(_oracle(grotto, i))
     assert dr_o < 0.02 and dc_o < 0.002
-    # absolute error (measured 0.008°, 3.5 mm; the oracle itself is 0.02°, 3.3 mm off: render↔photo matching
-    # bias, see the issue note) and RMSE (photo↔render match noise ≈ 0.9 px at the true pose)
+    # the issue's bar: absolute error and RMSE over the pose's inliers (3 px threshold: nearly all matches).
+    # Measured 0.009°, 0.6 mm, RMSE 0.41 px, 1231/1231 inliers (high-passed 41 px NCC with a forward–backward
+    # check, no matches near depth edges; the plain 21 px NCC gave 0.02°, 1.4 mm, 0.91 px)
     dr, dc = r.camera.pose_error(gt)
-    assert dr < 0.1 and dc < 0.01
-    assert r.rmse_px < 1.5 and r.n_inliers > 500
+    assert dr < 0.05 and dc < 0.005
+    assert r.rmse_px < 0.5 and r.n_inliers > 500 and r.n_inliers > 0.95 * len(r.inliers)
 
 
 def test_locate_photo_without_a_pose_by_search(grotto):
@@ -357,7 +362,8 @@ def test_locate_photo_without_a_pose_by_search(grotto):
     assert seed["kind"] == "search" and max(c["inliers"] for c in seed["candidates"]) >= cfg.search_min_inliers
     assert seed["candidates"][0]["kind"] == "station"
     dr, dc = r.camera.pose_error(gt)
-    assert dr < 0.15 and dc < 0.015  # measured 0.08°, 6 mm (oracle-limited as above)
+    assert dr < 0.05 and dc < 0.005  # measured 0.018°, 1.0 mm, RMSE 0.37 px
+    assert r.rmse_px < 0.5 and r.n_inliers > 500 and r.n_inliers > 0.95 * len(r.inliers)
     assert r.report["locate"]["converged"]
 
 

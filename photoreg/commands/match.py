@@ -28,7 +28,7 @@ def add_arguments(p) -> None:
     p.add_argument("--mask-a", type=Path, help="validity mask of A (non-zero = valid)")
     p.add_argument("--mask-b", type=Path, help="validity mask of B (non-zero = valid), e.g. a render's mask")
     p.add_argument("--out", type=Path, default=Path("matches"), help="output folder (default: ./matches)")
-    p.add_argument("--preset", choices=("photo", "render", "render_guided", "planar"), default="photo",
+    p.add_argument("--preset", choices=("photo", "render", "render_guided", "render_locate", "planar"), default="photo",
                    help="measured defaults: photo↔photo, photo↔render (CLAHE), planar scenes (homography)")
     p.add_argument("--config", type=Path, help="TOML file with a [match] table (overrides the preset)")
     p.add_argument("--levels", type=int, help="pyramid levels above full resolution (default 2)")
