@@ -20,8 +20,11 @@ rotation–translation trade-offs are as easy to follow as any other direction).
   binned) and the photo's grey value (histogram-equalized) at its projection, or its gradient
   magnitude (``mi_channel="gradient"``). By default both sides are *local contrast*: the photo
   minus its Gaussian mean over ``mi_highpass_px`` and the intensity minus its mean over the same
-  footprint in the render, which removes the low-frequency shading (lamp fall-off, incidence
-  angle, vignetting) that biases MI at coarse resolutions. The joint histogram uses a cubic
+  footprint (normalized convolution of the visible points splatted bilinearly at their own
+  projections, sampled there), which removes the low-frequency shading (lamp fall-off, incidence
+  angle, vignetting) that biases MI at coarse resolutions. (Taking that mean from the render image
+  at the first pixel of each point's splat put it up to half a splat up-left of the point: on the
+  grotto that moved the optimum by ~0.3 px and one start in five to a 0.9° wrong pose.) The joint histogram uses a cubic
   B-spline Parzen window on the photo axis (Mattes et al.), so MI is differentiable:
   ``dMI = Σ_p [w_p Σ_ab dK_p PMI_ab + dw_p (pmi_p − MI)] / Σ w``. MI is invariant to the
   radiometric transfer between the modalities, monotone or not. Reported in nats, with
@@ -31,7 +34,11 @@ rotation–translation trade-offs are as easy to follow as any other direction).
   intensity edges are scored by the photo's edge map ``E = m / (m + τ)`` (``m`` the gradient
   magnitude of the blurred photo, ``τ`` its median) minus its local mean (``edge_highpass_px``:
   moving the points into clutter does not pay): the weighted mean of ``E`` over the edge points.
-  It needs no shared texture, only shared outlines (far-side photos, other lighting). Dense scans
+  It needs no shared texture, only shared outlines (far-side photos, other lighting).
+  ``edge_map="idt"`` replaces ``E`` by Levinson & Thrun's inverse distance transform
+  ``αE + (1 − α) max_q E(q) γ^d`` (a broad basin) and ``depth_edge_weighting="jump"`` weights
+  scan-line depth edges by √(range jump): both measured on KITTI and *not* better there (the
+  single-frame edge score is maximized away from the truth once all 6 DoF are free), so off by default. Dense scans
   take both kinds of edges from the render; a structured scan that is sparse in the view (mobile
   LiDAR) takes depth jumps along its scan lines and intensity edges from its own grid image,
   since the render fills the gaps between sparse scan lines with steps that look like edges.
@@ -113,6 +120,11 @@ class DirectConfig:
     w_edge: float = 1.0
     mi_highpass_px: float = 4.0  # MI on local contrast: photo and intensity minus their means over this σ (level px)
     edge_highpass_px: float = 6.0  # edge map minus its local mean over this σ (level px)
+    edge_map: str = "contrast"  # contrast: E minus its local mean | idt: Levinson–Thrun inverse distance transform
+    edge_idt_gamma: float = 0.9  # idt: decay per px of the level (0.9: a basin of ~20 level px)
+    edge_idt_alpha: float = 1.0 / 3.0  # idt: weight of the edge map itself against its spread
+    depth_edge_weighting: str = "ratio"  # ratio: relative 2nd difference | jump: √(range jump, m) (grid scans)
+    depth_edge_min_jump: float = 0.3  # jump weighting: range jumps (m) below this are not edges
     normalize_terms: bool = True  # each term in units of its sampling standard error (else MI / mi_scale + edge)
     mi_scale: float = 0.1  # MI (nats) of a typical aligned cross-modal pair (used when normalize_terms is False)
     mi_channel: str = "grey"  # grey | gradient: the photo channel MI compares the scan intensity with
@@ -164,6 +176,13 @@ class DirectConfig:
         if self.depth_edges not in ("auto", "render", "grid"):
             raise InputError(f"unknown depth_edges {self.depth_edges!r}; valid: auto, render, grid",
                              field="depth_edges")
+        if self.edge_map not in ("contrast", "idt"):
+            raise InputError(f"unknown edge_map {self.edge_map!r}; valid: contrast, idt", field="edge_map")
+        if self.depth_edge_weighting not in ("ratio", "jump"):
+            raise InputError(f"unknown depth_edge_weighting {self.depth_edge_weighting!r}; valid: ratio, jump",
+                             field="depth_edge_weighting")
+        if not 0 < self.edge_idt_gamma < 1:
+            raise InputError(f"edge_idt_gamma must be within (0, 1), got {self.edge_idt_gamma}", field="edge_idt_gamma")
         if self.mi_channel not in _MI_CHANNELS:
             raise InputError(f"unknown mi_channel {self.mi_channel!r}; valid: {', '.join(_MI_CHANNELS)}",
                              field="mi_channel")
@@ -281,6 +300,20 @@ def _deriv(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return du, dv
 
 
+def _idt(E: np.ndarray, gamma: float, alpha: float) -> np.ndarray:
+    """Inverse distance transform of an edge map: ``α E + (1 − α) max_q E(q) γ^d(p, q)`` (chessboard d).
+
+    Iterated 3×3 dilations, until ``γ^k`` < 2 % of the maximum: a broad, monotone basin around every edge.
+    """
+    M = E.astype(np.float32, copy=True)
+    k = np.ones((3, 3), np.uint8)
+    n = int(math.ceil(math.log(0.02) / math.log(gamma)))
+    g = np.float32(gamma)
+    for _ in range(n):
+        M = np.maximum(E, g * cv2.dilate(M, k))
+    return (alpha * E + (1 - alpha) * M).astype(np.float32)
+
+
 def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
     if sigma <= 0:
         return img
@@ -295,7 +328,8 @@ class PhotoPyramid:
     """
 
     def __init__(self, photo, n_levels: int, *, blur_px: float = 1.0, mi_channel: str = "grey",
-                 highpass_px: float = 0.0, edge_highpass_px: float = 0.0):
+                 highpass_px: float = 0.0, edge_highpass_px: float = 0.0, edge_map: str = "contrast",
+                 idt_gamma: float = 0.9, idt_alpha: float = 1.0 / 3.0):
         g = _gray_float(photo)
         self.full_shape = g.shape
         self.mi_channel = mi_channel
@@ -312,8 +346,11 @@ class PhotoPyramid:
             mag = np.sqrt(gu * gu + gv * gv)
             tau = max(float(np.median(mag)), 1e-4)
             E = mag / (mag + tau)
-            E = _blur(E, 0.5 * s)
-            if edge_highpass_px > 0:  # edges relative to the local clutter: moving into texture does not pay
+            if edge_map == "idt":  # Levinson & Thrun (RSS 2013): D = αE + (1 − α) max_q E(q) γ^d(p, q)
+                E = _blur(_idt(E, idt_gamma, idt_alpha), 0.5 * s)
+            else:
+                E = _blur(E, 0.5 * s)
+            if edge_highpass_px > 0 and edge_map != "idt":  # edges relative to the local clutter
                 E = E - _blur(E, edge_highpass_px)
             if mi_channel == "gradient":
                 M = _equalize(np.clip(mag / max(float(np.percentile(mag, 99.5)), 1e-6), 0, 1))
@@ -329,6 +366,13 @@ class PhotoPyramid:
             stack = np.ascontiguousarray(np.stack([M, Mu, Mv, E, Eu, Ev], axis=2).astype(np.float32))
             self.levels.append(_Level(0.5**lev, stack, s))
 
+    @classmethod
+    def for_config(cls, photo, n_levels: int, cfg: DirectConfig) -> PhotoPyramid:
+        """The pyramid ``cfg`` asks for (blur, MI channel, high-pass, edge map)."""
+        return cls(photo, n_levels, blur_px=cfg.blur_px, mi_channel=cfg.mi_channel, highpass_px=cfg.mi_highpass_px,
+                   edge_highpass_px=cfg.edge_highpass_px, edge_map=cfg.edge_map, idt_gamma=cfg.edge_idt_gamma,
+                   idt_alpha=cfg.edge_idt_alpha)
+
     @staticmethod
     def n_levels_for(shape, coarse_size: int) -> int:
         w = max(shape[0], shape[1])
@@ -340,6 +384,20 @@ class PhotoPyramid:
         h, w = L.shape
         s = 0.5**lev
         return camera.copy(width=w, height=h, fx=camera.fx * s, fy=camera.fy * s, cx=camera.cx * s, cy=camera.cy * s)
+
+
+def _splat(uv: np.ndarray, val: np.ndarray, w: int, h: int) -> np.ndarray:
+    """Bilinear splat (H, W) float32 of the values ``val`` at pixel coordinates ``uv`` (outside: dropped)."""
+    out = np.zeros(h * w, np.float64)
+    u0 = np.floor(uv[:, 0]).astype(np.int64)
+    v0 = np.floor(uv[:, 1]).astype(np.int64)
+    fu = uv[:, 0] - u0
+    fv = uv[:, 1] - v0
+    for du, dv, wt in ((0, 0, (1 - fu) * (1 - fv)), (1, 0, fu * (1 - fv)), (0, 1, (1 - fu) * fv), (1, 1, fu * fv)):
+        uu, vv = u0 + du, v0 + dv
+        ok = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
+        out += np.bincount(vv[ok] * w + uu[ok], weights=(wt * val)[ok], minlength=h * w)
+    return out.reshape(h, w).astype(np.float32)
 
 
 def _sample(stack: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -478,7 +536,7 @@ def _point_intensity(scan) -> np.ndarray | None:
 _GRID_EDGE_CACHE: dict = {}
 
 
-def _grid_depth_jumps(scan) -> np.ndarray:
+def _grid_depth_jumps(scan, absolute: bool = False) -> np.ndarray:
     """Per point: relative range jump to its scan-line neighbours (second difference along the grid row).
 
     ``(r_prev + r_next − 2 r) / r`` (one-sided where a neighbour is missing): large on the near side of an
@@ -486,7 +544,7 @@ def _grid_depth_jumps(scan) -> np.ndarray:
     """
     import weakref
 
-    key = id(scan)
+    key = (id(scan), absolute)
     hit = _GRID_EDGE_CACHE.get(key)
     if hit is not None and hit[0]() is scan and hit[1] is scan.xyz:
         return hit[2]
@@ -503,6 +561,13 @@ def _grid_depth_jumps(scan) -> np.ndarray:
     next_ok[:-1] = prev_ok[1:]
     rp = np.where(prev_ok, np.roll(r, 1), np.nan)
     rn = np.where(next_ok, np.roll(r, -1), np.nan)
+    if absolute:  # the larger range step to a scan-line neighbour behind this point (m), 0 if none
+        j = np.maximum(np.nan_to_num(rp - r, nan=0.0), np.nan_to_num(rn - r, nan=0.0))
+        out = np.zeros(n, np.float32)
+        out[order] = np.maximum(j, 0.0)
+        _GRID_EDGE_CACHE[key] = (weakref.ref(scan), scan.xyz, out)
+        weakref.finalize(scan, _GRID_EDGE_CACHE.pop, key, None)
+        return out
     with np.errstate(invalid="ignore", divide="ignore"):
         both = prev_ok & next_ok
         j = np.where(both, rp + rn - 2 * r, np.where(prev_ok, rp - r, np.where(next_ok, rn - r, 0.0)))
@@ -581,7 +646,11 @@ def _select_points(scan, offset, camera: Camera, mesh, cfg: DirectConfig, rng, b
     wd_vis = np.zeros(n_vis, np.float32)
     wi_vis = np.zeros(n_vis, np.float32)
     ratio = cfg.depth_edge_ratio
-    if mode == "grid":
+    if mode == "grid" and cfg.depth_edge_weighting == "jump":  # Levinson & Thrun: √(range jump) on the near side
+        jump = _grid_depth_jumps(scan, absolute=True)[vis]
+        wd_vis = np.where(jump >= cfg.depth_edge_min_jump, np.sqrt(np.clip(jump, 0, 4.0) / 4.0), 0.0)
+        wd_vis = wd_vis.astype(np.float32)
+    elif mode == "grid":
         jump = _grid_depth_jumps(scan)[vis]
         wd_vis = np.clip((jump - ratio) / ratio, 0.0, 1.0).astype(np.float32)
     else:
@@ -634,12 +703,20 @@ def _select_points(scan, offset, camera: Camera, mesh, cfg: DirectConfig, rng, b
     # MI points: rank-normalized intensity, binned
     if inten is not None:
         iv_vals = inten[vis]
-        if cfg.mi_highpass_px > 0:  # intensity minus its local mean in the render (normalized convolution)
+        if cfg.mi_highpass_px > 0:  # intensity minus its local mean (normalized convolution of the points)
             sig = cfg.mi_highpass_px * 2**lev * rc.width / camera.width
             img = (r.image if r.image.ndim == 2 else r.image.mean(axis=2)).astype(np.float32)
-            m = valid.astype(np.float32)
-            loc = _blur(img * m, sig) / np.maximum(_blur(m, sig), 1e-6)
-            iv_vals = (img - loc).ravel()[pix].astype(np.float64)
+            val = img.ravel()[pix]  # the point's own (normalized) intensity: its splat shows it
+            # the local mean is taken from the points splatted bilinearly at their own projections and
+            # sampled there: the render image (nearest-depth splats) and the first pixel of a splat are
+            # offset from the point by up to half a splat, which shifted the high-passed intensity and
+            # biased the optimum by ~0.3 px on the grotto
+            uv_r = np.nan_to_num(rc.project(scan.xyz[vis]), nan=-1.0)
+            acc = _splat(uv_r, val, rc.width, rc.height)
+            cnt = _splat(uv_r, np.ones(n_vis, np.float32), rc.width, rc.height)
+            loc = _blur(acc, sig) / np.maximum(_blur(cnt, sig), 1e-6)
+            loc_p = _sample(loc[:, :, None], uv_r)[:, 0]
+            iv_vals = (val - loc_p).astype(np.float64)
         order = np.argsort(iv_vals, kind="stable")
         ranks = np.empty(n_vis)
         ranks[order] = (np.arange(n_vis) + 0.5) / n_vis
@@ -946,10 +1023,7 @@ def score_camera(photo, scan, camera: Camera, *, mesh=None, config: DirectConfig
     """
     cfg = config or DirectConfig()
     _check_inputs(photo, scan, camera)
-    pyr = photo if isinstance(photo, PhotoPyramid) else PhotoPyramid(photo, level + 1, blur_px=cfg.blur_px,
-                                                                     mi_channel=cfg.mi_channel,
-                                                                     highpass_px=cfg.mi_highpass_px,
-                                                                     edge_highpass_px=cfg.edge_highpass_px)
+    pyr = photo if isinstance(photo, PhotoPyramid) else PhotoPyramid.for_config(photo, level + 1, cfg)
     from .render import prepare_scan
 
     offset = prepare_scan(scan).offset
@@ -983,8 +1057,7 @@ def refine_direct(photo, scan, camera_init: Camera, *, mesh=None, config: Direct
     else:
         shape = np.asarray(photo).shape[:2]
         n_lev = cfg.levels if cfg.levels is not None else PhotoPyramid.n_levels_for(shape, cfg.coarse_size)
-        pyr = PhotoPyramid(photo, max(1, int(n_lev)), blur_px=cfg.blur_px, mi_channel=cfg.mi_channel,
-                           highpass_px=cfg.mi_highpass_px, edge_highpass_px=cfg.edge_highpass_px)
+        pyr = PhotoPyramid.for_config(photo, max(1, int(n_lev)), cfg)
     n_lev = len(pyr.levels) if cfg.levels is None else min(int(cfg.levels), len(pyr.levels))
     finest = min(max(0, int(cfg.finest_level)), n_lev - 1)
     level_order = list(range(n_lev - 1, finest - 1, -1))

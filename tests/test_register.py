@@ -115,11 +115,46 @@ def test_killed_run_resumes_from_last_finished_step(grotto_project, tmp_path):
     p.wait()
     first = json.loads(done.read_text())["finished"]
     mtime = done.stat().st_mtime_ns
-    assert not (root / "work" / "06_export").exists()
+    assert not (root / "work" / "07_export").exists()
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1200)
     assert r.returncode == 0, r.stderr[-2000:]
     assert done.stat().st_mtime_ns == mtime and json.loads(done.read_text())["finished"] == first
-    assert (root / "work" / "06_export" / "step.json").is_file()
+    assert (root / "work" / "07_export" / "step.json").is_file()
     assert (root / "cameras" / "colmap").is_dir()
     # the killed step's temporary folder is cleaned up by the rerun
     assert not [d.name for d in (root / "work").iterdir() if ".tmp" in d.name]
+
+
+def test_direct_refinement_step_reuses_earlier_steps_and_reports_per_photo(registered):
+    """Runs last in this module: re-registers the fixture's project in place with the direct step on.
+
+    Every direct pose the refinement trusts is used (``direct_min_control`` above any photo's
+    control), so the test measures the direct poses themselves against the ground truth.
+    """
+    from photoreg.pipeline.register import RegisterConfig, evaluate_against_ground_truth, register_project
+
+    root, rep0, _ = registered
+    gt = _gt(root)
+    before = {n: Camera.from_dict(d) for n, d in rep0["cameras"].items()}
+    done = {s: json.loads((root / "work" / s / "step.json").read_text())["finished"]
+            for s in ("01_sfm", "02_seeds", "04_control", "05_adjust")}
+    names = sorted(before)[:2]
+    rep = register_project(root, config=RegisterConfig(seeds=3, direct_refine=True, direct_photos=names,
+                                                       direct_min_control=10**9, direct={"max_rounds": 2}))
+    # the direct settings do not invalidate the earlier steps
+    for s, t in done.items():
+        assert json.loads((root / "work" / s / "step.json").read_text())["finished"] == t, s
+    assert rep["steps"]["direct"]["refined"] == names
+    after = {n: Camera.from_dict(d) for n, d in rep["cameras"].items()}
+    for n in names:
+        d = rep["per_image"][n]["direct"]
+        assert d["accepted"] is not None and d["used"] == d["accepted"], d
+        assert d["score"] is not None and len(d["std_angles_deg"]) == 3
+        rot, ctr = after[n].pose_error(gt[n])
+        if d["used"]:  # a trusted direct pose is close to the truth (measured 0.02–0.07° / 1–4 mm)
+            assert rot < 0.15 and ctr < 0.01, (n, rot, ctr, d)
+        else:
+            assert d["reason"] and np.allclose(after[n].R, before[n].R)
+    for n in set(before) - set(names):  # photos not asked for are untouched
+        assert np.allclose(after[n].R, before[n].R) and np.allclose(after[n].center, before[n].center)
+    assert evaluate_against_ground_truth(after, gt)["median"]["rotation_deg"] < 0.1

@@ -107,8 +107,7 @@ def main(argv=None) -> int:
         cam = read_calib(d / "calib" / f"{fr}.txt")
         photo = cv2.imread(str(d / "image_2" / f"{fr}.png"))
         n_lev = cfg.levels or PhotoPyramid.n_levels_for(photo.shape[:2], cfg.coarse_size)
-        pyr = PhotoPyramid(photo, n_lev, blur_px=cfg.blur_px, mi_channel=cfg.mi_channel,
-                           highpass_px=cfg.mi_highpass_px, edge_highpass_px=cfg.edge_highpass_px)
+        pyr = PhotoPyramid.for_config(photo, n_lev, cfg)
         for i in range(n):
             start = perturb_camera(cam, args.rot, args.trans, np.random.default_rng(args.seed + 1000 * fi + i))
             t0 = time.perf_counter()

@@ -12,8 +12,11 @@ def add_arguments(p):
     p.add_argument("--seeds", type=int, help="photos to locate against the scan (default 3)")
     p.add_argument("--seed-start", choices=["auto", "station", "search"], help="first viewpoint of the seeds")
     p.add_argument("--from", dest="from_step", metavar="STEP",
-                   help="rerun from this step (01_sfm, 02_seeds, 03_transfer, 04_control, 05_adjust, 06_export)")
+                   help="rerun from this step (01_sfm, 02_seeds, 03_transfer, 04_control, 05_adjust, 06_direct, "
+                        "07_export)")
     p.add_argument("--formats", help="comma-separated camera formats (default: all)")
+    p.add_argument("--direct", action="store_true",
+                   help="refine each photo directly against the scan (MI + edges) as the last step")
 
 
 def run(args) -> int:
@@ -29,6 +32,8 @@ def run(args) -> int:
         changes["seeds"] = args.seeds
     if args.seed_start:
         changes["seed_start"] = args.seed_start
+    if getattr(args, "direct", False):
+        changes["direct_refine"] = True
     if args.formats:
         changes["formats"] = [f.strip() for f in args.formats.split(",") if f.strip()]
     if changes:

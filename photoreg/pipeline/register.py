@@ -12,7 +12,13 @@ Steps (each resumable, see :mod:`photoreg.pipeline`):
    (guided by the pose); the inlier 2D–3D pairs are its control points.
 5. ``05_adjust`` — bundle adjustment with the scan points fixed (:func:`photoreg.align.adjust`);
    photos SfM could not orient are resected from their control.
-6. ``06_export`` — camera files (COLMAP text+binary, Metashape XML, Bundler, PMVS, OpenCV JSON,
+6. ``06_direct`` — optional (``direct_refine``): each registered photo is refined directly against
+   the scan (mutual information + edges, :func:`photoreg.refine.refine_direct`) from its adjusted
+   pose. The direct optimum replaces the adjusted pose only when it is trusted (``converged``) and
+   the photo's feature support is weak (fewer than ``direct_min_control`` control points within
+   2 px): on scenes where features work they are the more precise (measured on the synthetic
+   grotto), so there the direct result is a per-photo check (score, verdict, uncertainty, change).
+7. ``07_export`` — camera files (COLMAP text+binary, Metashape XML, Bundler, PMVS, OpenCV JSON,
    nerfstudio) in ``cameras/`` and the report in ``report/``.
 
 Photos that cannot be read or oriented are skipped with the reason; the run goes on with the rest.
@@ -38,7 +44,7 @@ from .model_io import load_model, save_model
 
 log = logging.getLogger(__name__)
 
-STEPS = ["01_sfm", "02_seeds", "03_transfer", "04_control", "05_adjust", "06_export"]
+STEPS = ["01_sfm", "02_seeds", "03_transfer", "04_control", "05_adjust", "06_direct", "07_export"]
 CAMERA_FORMATS = ["colmap", "colmap-bin", "metashape", "bundler", "pmvs", "opencv", "nerfstudio"]
 
 
@@ -66,6 +72,16 @@ class RegisterConfig:
     sfm: dict = field(default_factory=dict)
     #: attribute rendered for matching ("intensity", "rgb" or "auto": intensity, else colour)
     attribute: str = "auto"
+    #: refine each registered photo directly against the scan (MI + edges) as the last step; off by
+    #: default: on the synthetic grotto the feature poses are the more precise and it costs ~10 s a photo
+    direct_refine: bool = False
+    #: the direct pose replaces the adjusted one only for photos with fewer control points (within 2 px)
+    #: than this, i.e. where features are weak; otherwise it is reported as a check
+    direct_min_control: int = 50
+    #: photos to refine directly (None: all registered)
+    direct_photos: list | None = None
+    #: photoreg.refine.DirectConfig overrides (e.g. {max_rounds = 2})
+    direct: dict = field(default_factory=dict)
 
     def __post_init__(self):
         if self.seeds < 1:
@@ -73,6 +89,17 @@ class RegisterConfig:
         if self.seed_start not in ("auto", "station", "search"):
             raise InputError(f"seed_start {self.seed_start!r} is not one of auto, station, search",
                              field="register.seed_start")
+        from ..refine import DirectConfig
+
+        valid = [f.name for f in dataclasses.fields(DirectConfig)]
+        unknown = sorted(set(self.direct) - set(valid))
+        if unknown:
+            raise InputError(f"unknown direct refinement key(s) {unknown}; valid: {', '.join(valid)}",
+                             field="register.direct")
+        DirectConfig(**self.direct)  # validates the values
+        if self.direct_min_control < 0:
+            raise InputError(f"direct_min_control must be ≥ 0, got {self.direct_min_control}",
+                             field="register.direct_min_control")
         bad = sorted(set(self.formats) - set(CAMERA_FORMATS))
         if bad:
             raise InputError(f"unknown camera formats {bad}; valid: {CAMERA_FORMATS}", field="register.formats")
@@ -188,6 +215,8 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
     inputs = [*photos, scan_path] + ([mesh_path] if mesh_path else [])
     cfg_d = dataclasses.asdict(cfg)
     fp_prev = fingerprint(inputs, cfg_d)
+    direct_keys = ("direct_refine", "direct_min_control", "direct_photos", "direct")
+    cfg_direct = {k: cfg_d.pop(k) for k in direct_keys}  # only steps 06 and later depend on these
     t_all = time.perf_counter()
     skipped: dict[str, str] = {}
 
@@ -373,6 +402,24 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
     cams_json = json.loads((project.step_dir("05_adjust") / "cameras.json").read_text())["cameras"]
     final_cams = {d["name"]: Camera.from_dict(d) for d in cams_json}
 
+    # ---- 06 direct
+    def step_direct(tmp: Path) -> dict:
+        cams = dict(final_cams)
+        records: dict = {}
+        if cfg.direct_refine:
+            records = _direct_refine(project, cfg, cams, control, scan(), mesh(), say, progress)
+        write_json_atomic(tmp / "cameras.json", {"cameras": [c.to_dict() | {"name": n} for n, c in cams.items()]})
+        write_json_atomic(tmp / "direct.json", records)
+        return {"enabled": bool(cfg.direct_refine), "refined": sorted(records),
+                "accepted": sorted(n for n, r in records.items() if r.get("accepted")),
+                "replaced": sorted(n for n, r in records.items() if r.get("used"))}
+
+    direct_summary, _ = run_step(project, "06_direct", step_direct, fingerprint_=fingerprint(
+        inputs, {**cfg_d, **cfg_direct, "cams": [c.to_dict() for c in final_cams.values()]}))
+    ddir = project.step_dir("06_direct")
+    direct_records = json.loads((ddir / "direct.json").read_text())
+    final_cams = {d["name"]: Camera.from_dict(d) for d in json.loads((ddir / "cameras.json").read_text())["cameras"]}
+
     for p in readable:
         if p.name not in final_cams:
             why = (control_summary.get("failed", {}).get(p.name)
@@ -394,16 +441,17 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                 written[fmt] = f"not written: {e}"
         return {"formats": written}
 
-    export_summary, _ = run_step(project, "06_export", step_export, fingerprint_=fingerprint(
+    export_summary, _ = run_step(project, "07_export", step_export, fingerprint_=fingerprint(
         inputs, {**cfg_d, "cams": [c.to_dict() for c in final_cams.values()]}))
-    _publish(project, project.step_dir("06_export") / "cameras", project.cameras_dir)
+    _publish(project, project.step_dir("07_export") / "cameras", project.cameras_dir)
 
     report = {"project": str(project.root), "scan": scan_path.name, "photos": len(photos),
               "registered": sorted(final_cams), "skipped": skipped, "steps": {
                   "sfm": sfm_summary, "seeds": seeds_summary, "transfer": _brief(transfer_summary),
-                  "control": control_summary, "adjust": _brief(adjust_summary), "export": export_summary},
+                  "control": control_summary, "adjust": _brief(adjust_summary), "direct": direct_summary,
+                  "export": export_summary},
               "cameras": {n: c.to_dict() for n, c in final_cams.items()},
-              "per_image": _per_image(final_cams, control, control_json, adjust_summary),
+              "per_image": _per_image(final_cams, control, control_json, adjust_summary, direct_records),
               "seconds": round(time.perf_counter() - t_all, 2), "fingerprint": fp_prev}
     try:
         from ..report import write_report
@@ -419,7 +467,54 @@ def _brief(summary: dict) -> dict:
         {"images": summary["report"].get("images")} if isinstance(summary.get("report"), dict) else {})
 
 
-def _per_image(final_cams, control, control_json, adjust_summary) -> dict:
+def _direct_refine(project: Project, cfg: RegisterConfig, cams: dict, control: dict, scan, mesh, say,
+                   progress) -> dict:
+    """Direct refinement of each registered photo from its adjusted pose (updates ``cams`` in place).
+
+    Returns per photo the :meth:`DirectResult.to_dict` record (less the camera) with ``accepted``
+    (the refinement's own verdict), ``used`` (its pose replaced the adjusted one: accepted and the
+    photo has fewer than ``direct_min_control`` control points within 2 px), ``control_inliers_2px``
+    and ``change_deg`` / ``change_m`` (direct optimum − adjusted pose).
+    """
+    from ..refine import DirectConfig, refine_direct
+    from ..resection import reprojection_errors
+
+    dcfg = DirectConfig(**cfg.direct)
+    names = sorted(cams) if cfg.direct_photos is None else [n for n in cfg.direct_photos if n in cams]
+    out: dict = {}
+    for i, name in enumerate(names):
+        if progress:
+            progress(i, len(names), f"direct {name}")
+        cam = cams[name]
+        n_ctrl = 0
+        if name in control:
+            e = reprojection_errors(cam, *control[name])
+            n_ctrl = int((e[np.isfinite(e)] < 2.0).sum())
+        try:
+            img = _read_photo(project.root / "photos" / name)
+            res = refine_direct(img, scan, cam, mesh=mesh, config=dcfg)
+        except PhotoregError as e:
+            out[name] = {"accepted": False, "used": False, "reason": str(e), "control_inliers_2px": n_ctrl}
+            say(f"  direct {name}: failed ({e})")
+            continue
+        rec = res.to_dict()
+        rec.pop("camera", None)
+        rec.pop("trust", None)
+        rot, ctr = res.camera.pose_error(cam)
+        use = bool(res.converged and n_ctrl < cfg.direct_min_control)
+        rec.update(accepted=bool(res.converged), used=use, control_inliers_2px=n_ctrl, change_deg=float(rot),
+                   change_m=float(ctr), peak_z=rec.get("peak_z"))
+        if use:
+            cams[name] = res.camera.copy(name=cam.name)
+        out[name] = rec
+        say(f"  direct {name}: {res.summary()}; {'pose replaced' if use else 'adjusted pose kept'} "
+            f"({n_ctrl} control points within 2 px)")
+    if progress:
+        progress(len(names), len(names), "")
+    return out
+
+
+def _per_image(final_cams, control, control_json, adjust_summary, direct_records=None) -> dict:
     out = {}
     images = (adjust_summary.get("report") or {}).get("images", {}) if isinstance(adjust_summary, dict) else {}
     for n, cam in final_cams.items():
@@ -438,6 +533,11 @@ def _per_image(final_cams, control, control_json, adjust_summary) -> dict:
             d["std_angles_deg"] = loc["std_angles_deg"]
         if n in images:
             d["adjustment"] = images[n]
+        if direct_records and n in direct_records:
+            r = direct_records[n]
+            d["direct"] = {k: r.get(k) for k in ("accepted", "used", "reason", "score", "score_start", "peak_z",
+                                                 "sharpness", "agreement_px", "std_center_m", "std_angles_deg",
+                                                 "change_deg", "change_m", "time_s")}
         out[n] = d
     return out
 
