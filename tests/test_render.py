@@ -527,3 +527,22 @@ def test_compiled_zbuffer_matches_brute_force_and_is_thread_safe(grotto):
     with ThreadPoolExecutor(4) as pool:
         parallel = list(pool.map(lambda c: render_pinhole(scene.scan, c).index, cams))
     assert all(np.array_equal(a, b) for a, b in zip(serial, parallel))
+
+
+def test_shown_points_are_unbiased_at_4_px_per_point(grotto):
+    """At ≈4.4 px per scan point each pixel shows the front point nearest to its centre: the offset
+    from pixel centre to the shown point's projection averages out in every image quadrant (a
+    nearest-depth z-buffer alone shifts the texture towards the near side of slanted surfaces by
+    up to 0.6 px, in opposite directions on the left and right of a view)."""
+    for cam0 in grotto.cameras:
+        cam = cam0.scaled(2.0)
+        r = render_pinhole(grotto.scan, cam)
+        vv, uu = np.nonzero(r.mask)
+        d = cam.project(r.points(np.stack([uu, vv], axis=1).astype(float))) - np.stack([uu, vv], axis=1)
+        for qx in (0, 1):
+            for qy in (0, 1):
+                q = ((uu >= cam.width / 2) == qx) & ((vv >= cam.height / 2) == qy)
+                if q.sum() < 2000:
+                    continue
+                m = d[q].mean(axis=0)
+                assert np.abs(m).max() < 0.1, (cam.name, qx, qy, m)
