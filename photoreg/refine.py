@@ -46,7 +46,12 @@ rotation–translation trade-offs are as easy to follow as any other direction).
   sampling standard error at the round's start (``normalize_terms``), so a term on few points
   weighs less.
 
-**Coarse to fine.** A Gaussian pyramid down to about ``coarse_size`` px. At the coarsest level an
+**Coarse to fine.** A Gaussian pyramid down to about ``coarse_size`` px, used down to ``finest_level``
+or, for a photo finer than the scan, to the finest level with at least ``min_point_density`` visible
+points per pixel (measured at the start pose): with several px between the points the objective
+samples photo detail the scan does not resolve, and at 1 MP / 6 MP with a 0.4° grotto scan the
+full-resolution levels ended 0.09° / 0.41° off and "too flat" (now 0.05° / 0.06°, the finest level
+used 577 / 707 px wide). The finest level used always refines the full pose with both terms. At the coarsest level an
 exhaustive search over rotations (± ``search_deg`` about the camera axes, grid of
 ``search_step_px``; the best grid maxima refined locally) gives a wide basin; the coarse levels
 then refine the rotation only (a low-resolution image hardly tells rotation from translation) and
@@ -56,8 +61,9 @@ refine the full pose with both terms. Each round may move the points by at most 
 (default: a quarter of the median depth of the visible points) from the start, else it stops
 ("ran away").
 
-**Trust.** At the final pose, at the finest level at most ``assess_max_width`` px wide, with the
-point set held fixed:
+**Trust.** At the final pose, at the finest level used that is at most ``assess_max_width`` px wide
+(so that "1 px" means about the same misalignment relative to the scan's point spacing whatever
+the photo's size), with the point set held fixed:
 
 * ``peak_z``: the height of the score above random poses ``check_radius_px`` away, in robust
   standard deviations of the score over those poses (its background noise);
@@ -73,6 +79,11 @@ point set held fixed:
   within one blur footprint, whose errors are correlated), as ``std_center`` (world axes, metres),
   ``std_angles_deg`` (about the camera's x, y, z axes) and ``std_focal_px``. It is the
   noise-limited precision; systematic differences between the modalities are not in it.
+
+``mi_edge_clearance_px`` (off by default) leaves MI points within that many level px of a relative
+depth jump above ``mi_jump_ratio`` (or of the covered area's border) out; measured on the grotto
+(2 scenes × 2 photos, from the true pose) it changed the final error by ±0.03° either way, i.e.
+within the scatter of the estimate, so it is not used.
 
 The result has ``converged=False`` and a ``reason`` when the objective is flat or not at a maximum
 (curvature ≤ 0, ``sharpness`` below ``min_sharpness``), the peak is not significant (``peak_z``
@@ -132,13 +143,16 @@ class DirectConfig:
     refine_focal: bool = False
     levels: int | None = None  # pyramid levels; None: coarsest level about ``coarse_size`` px wide
     coarse_size: int = 200
-    finest_level: int = 0  # 0: the full-resolution photo is the last level
+    finest_level: int = 0  # 0: the full-resolution photo is the last level ...
+    min_point_density: float = 0.05  # ... or the finest level with at least this many visible points per px (0: off)
     blur_px: float = 1.0  # Gaussian blur (σ, px of the level) after the pyramid reduction
     max_points: int = 40000  # MI points per round at most (random subset of the visible points)
     max_edge_points: int = 20000
     points_per_pixel: float = 0.25  # at coarse levels at most this many points per level pixel ...
     min_level_points: int = 8000  # ... but at least this many
     depth_edge_ratio: float = 0.08  # relative depth jump that makes a depth discontinuity
+    mi_jump_ratio: float = 0.03  # MI points are kept clear of relative depth jumps above this (dense scans) ...
+    mi_edge_clearance_px: float = 0.0  # ... by this many px of the level (0: off)
     depth_edge_radius: int = 2  # neighbourhood (px of the render) searched for the jump
     depth_edges: str = "auto"  # auto | render | grid (range jumps along the scan lines of a structured scan)
     sparse_density: float = 0.25  # visible points per covered render pixel below which a scan counts as sparse
@@ -160,7 +174,7 @@ class DirectConfig:
     max_translation: float | None = None  # metres; None: 0.25 × median depth of the visible points
     min_points: int = 100
     min_peak_z: float = 5.0  # peak height above poses 8 px away, in robust standard deviations
-    min_sharpness: float = 0.1  # score drop per px along the weakest direction, noise units
+    min_sharpness: float = 0.05  # score drop per px (of the finest level used) along the weakest direction, noise units
     max_disagreement_px: float = 2.0
     check_radius_px: float = 8.0  # radius of the random poses the peak is compared with (px of the assessed level)
     check_samples: int = 24
@@ -523,6 +537,7 @@ class _Points:
     n_visible: int
     n_depth_edges: int
     n_intensity_edges: int
+    covered_px: float = 0.0  # pixels of ``camera`` the visible points cover (render coverage, scaled)
 
 
 def _point_intensity(scan) -> np.ndarray | None:
@@ -691,6 +706,22 @@ def _select_points(scan, offset, camera: Camera, mesh, cfg: DirectConfig, rng, b
             if thr > 0:
                 wi_vis = (np.clip((gi - thr) / thr, 0.0, 1.0) * cfg.intensity_edge_weight).astype(np.float32)
     ew = np.maximum(wd_vis, wi_vis).astype(np.float64)
+    # MI points near depth jumps / the coverage border (dense scans): what is seen there changes with the
+    # pose (occlusion) and the photo's blur and high-pass mix both surfaces
+    clear_ok = np.ones(n_vis, bool)
+    if cfg.mi_edge_clearance_px > 0 and (not sparse or scan.grid is None or n_vis >= 0.05 * float(valid.sum())):
+        dep = np.where(valid, r.depth, 0.0).astype(np.float32)
+        k3 = np.ones((3, 3), np.uint8)
+        dmx = cv2.dilate(dep, k3)
+        dmn = cv2.erode(np.where(valid, dep, np.float32(np.inf)).astype(np.float32), k3)
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            jm = valid & ((dmx - dmn) > cfg.mi_jump_ratio * np.maximum(dep, 1e-6))
+        jm |= valid & (cv2.erode(valid.astype(np.uint8), k3) == 0)
+        dist = cv2.distanceTransform((~jm).astype(np.uint8), cv2.DIST_L2, 5)
+        rad = cfg.mi_edge_clearance_px * 2**lev * rc.width / camera.width
+        clear_ok = dist.ravel()[pix] >= rad
+        log.debug("MI clearance: %.1f %% of the covered pixels at jumps, %d of %d points kept",
+                  100 * jm.sum() / max(valid.sum(), 1), clear_ok.sum(), n_vis)
     # points near the image border may leave it within a round: keep them out
     if margin > 0:
         uvp = camera.project(scan.xyz[vis])
@@ -730,7 +761,7 @@ def _select_points(scan, offset, camera: Camera, mesh, cfg: DirectConfig, rng, b
     # subsets by a fixed pseudo-random key per scan point: the same points stay selected from round to
     # round (as long as they are visible), so the objective does not change with each new sample
     key = (vis.astype(np.float64) * 0.6180339887498949 + cfg.seed * 0.1234567) % 1.0
-    mi_all = np.flatnonzero((a_bin >= 0) & inside)
+    mi_all = np.flatnonzero((a_bin >= 0) & inside & clear_ok)
     if len(mi_all) > cap:
         mi_all = np.sort(mi_all[np.argpartition(key[mi_all], cap)[:cap]])
     edge_all = np.flatnonzero(ew > 0)
@@ -745,7 +776,7 @@ def _select_points(scan, offset, camera: Camera, mesh, cfg: DirectConfig, rng, b
     kind = np.where(wd_vis >= wi_vis, 1, 2).astype(np.int8)
     kind[ew == 0] = 0
     return _Points(X, a_bin[keep], ew[keep], kind[keep], remap[mi_all], remap[edge_all], float(np.median(zs)), n_vis,
-                   n_de, n_ie)
+                   n_de, n_ie, float(valid.sum()) * npx / float(rc.width * rc.height))
 
 
 # ============================================================================ objective
@@ -1070,6 +1101,16 @@ def refine_direct(photo, scan, camera_init: Camera, *, mesh=None, config: Direct
     max_trans = cfg.max_translation
     reason = ""
     ran_away = False
+    if cfg.min_point_density > 0 and finest < n_lev - 1:
+        # levels finer than the scan are not used: with a few px between the points the objective samples
+        # photo detail the scan does not resolve (rough, aliased), and its curvature is not that of the verdict
+        p0 = _select_points(scan, offset, cam, mesh, cfg, rng, cfg.bins, max_points=1)
+        dens = p0.n_visible / max(p0.covered_px, 1.0)
+        while finest < n_lev - 1 and dens * 4.0**finest < cfg.min_point_density:
+            finest += 1
+        level_order = list(range(n_lev - 1, finest - 1, -1))
+        total_rounds = len(level_order) * cfg.max_rounds
+        log.debug("%d visible points per 1000 px: finest level %d", int(1000 * dens), finest)
     if cfg.search_deg > 0:
         cam, info = _search_rotation(pyr, scan, offset, mesh, cam, level_order[0], cfg, rng)
         if info:
@@ -1091,14 +1132,14 @@ def refine_direct(photo, scan, camera_init: Camera, *, mesh=None, config: Direct
                 reason = f"only {pts.n_visible} scan points visible at level {lev}"
                 break
             pose = _Pose(cam_l, offset, pts.z_med, cfg.refine_focal)
-            obj = _Objective(pose, pts, pyr.levels[lev], cam_l, cfg, weights=_level_weights(lev, cfg))
+            obj = _Objective(pose, pts, pyr.levels[lev], cam_l, cfg, weights=_level_weights(lev, cfg, finest))
             if not (obj.use_mi or obj.use_edge):
                 raise RegistrationError(
                     f"photo {camera_init.name!r}: the objective has no usable term (MI points "
                     f"{len(pts.mi_idx)}, edge points {len(pts.edge_idx)}); the scan needs intensity or "
                     "depth edges in view")
             S0, _ = obj.value(np.zeros(pose.k))
-            free = slice(0, 3) if lev >= cfg.pose_levels else None
+            free = slice(0, 3) if lev >= cfg.pose_levels and lev > finest else None
             x = _maximize(obj, cfg.max_step_px, cfg.max_iter, free=free)
             S1, terms = obj.value(x)
             if S1 < S0:  # the line search may end slightly worse: keep the start
@@ -1145,9 +1186,10 @@ def refine_direct(photo, scan, camera_init: Camera, *, mesh=None, config: Direct
     return res
 
 
-def _level_weights(lev: int, cfg: DirectConfig) -> tuple[float, float]:
-    """(w_mi, w_edge) at level ``lev``: the edge term only at the ``edge_levels`` finest levels (unless alone)."""
-    use_edge = lev < cfg.edge_levels or "mi" not in cfg.terms or cfg.w_mi == 0
+def _level_weights(lev: int, cfg: DirectConfig, finest: int = 0) -> tuple[float, float]:
+    """(w_mi, w_edge) at level ``lev``: the edge term only at the ``edge_levels`` finest levels and at the finest
+    level used (unless alone)."""
+    use_edge = lev < cfg.edge_levels or lev <= finest or "mi" not in cfg.terms or cfg.w_mi == 0
     return cfg.w_mi, (cfg.w_edge if use_edge else 0.0)
 
 

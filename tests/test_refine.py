@@ -79,7 +79,11 @@ def test_grotto_converges_from_3deg_10cm_with_unlike_intensity(grotto, seed):
 
     Measured (seeds 7, 1, 2, 3, 4): 0.059–0.070° / 3.1–3.6 mm, the same optimum from every start (from
     the true pose too): a pitch / vertical-shift trade-off that moves the image by only 0.15 px RMS.
-    The issue's target is 0.05° / 5 mm: the rotation part is not reached on this 640×480 photo.
+    The issue's target is 0.05° / 5 mm: the rotation part is not reached on this 640×480 photo. It is
+    scatter, not one bias: from the true pose, over 2 scenes × 2 photos, the error is 0.05–0.08° with the
+    defaults and moves by ±0.03–0.1° (in varying directions) with blur_px 0.5–1.5, mi_highpass_px 2–8,
+    bins 16 or MI points kept clear of depth jumps, and stays the same without scan noise; the reported
+    σ of the angles is ≈ 0.04°.
     """
     cam = grotto.cameras[0]
     start = perturb_camera(cam, 3.0, 0.10, np.random.default_rng(seed))
@@ -109,6 +113,20 @@ def test_assessment_accepts_the_true_pose_and_rejects_a_wrong_one(grotto):
     assert at_truth.converged, at_truth.reason
     assert at_truth.peak_z > 2 * wrong.peak_z and at_truth.terms["mi"] > 3 * wrong.terms["mi"]
     assert not wrong.converged and wrong.reason
+
+
+def test_photo_finer_than_the_scan_is_refined_and_assessed_at_the_scan_resolution(grotto):
+    """A 2× photo (1280×960: 0.03 visible points per px) is refined down to level 1 only, and the verdict
+    is made there, so a good pose is still trusted (at 1 MP / 6 MP the full-resolution levels ended 0.09° /
+    0.41° off and 'too flat'; tools/bench_direct.py now gives 0.05° / 0.06°)."""
+    cam = grotto.cameras[0]
+    big = cam.scaled(2.0)
+    photo = cv2.resize(grotto.photos[0], (big.width, big.height), interpolation=cv2.INTER_LINEAR)
+    res = refine_direct(photo, grotto.scan, big, config=DirectConfig(max_rounds=0, search_deg=0))
+    assert res.trust["level"] == 1
+    assert res.converged, res.reason
+    off = DirectConfig(max_rounds=0, search_deg=0, min_point_density=0.0, assess_max_width=2000)
+    assert refine_direct(photo, grotto.scan, big, config=off).trust["level"] == 0
 
 
 def test_ten_degree_start_converges_or_reports_failure(grotto):

@@ -91,7 +91,8 @@ def main(argv=None) -> int:
         t_eval = float(np.median(ts))
         t_base = t_eval * res.evaluations
         print(f"{name} ({cam.width}×{cam.height}): ours {t_ours:.2f} s ({res.evaluations} evaluations, "
-              f"{'converged' if res.converged else 'NOT converged: ' + res.reason}), error {rot:.4f}° / "
+              f"{'converged' if res.converged else 'NOT converged: ' + res.reason}; peak {res.peak_z:.1f}σ, "
+              f"sharpness {res.sharpness:.2f}, finest level {res.trust.get('level')}), error {rot:.4f}° / "
               f"{ctr * 1000:.1f} mm; render-per-iteration {t_eval:.3f} s per evaluation → {t_base:.1f} s",
               flush=True)
         if args.overlays:
