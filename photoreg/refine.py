@@ -42,6 +42,17 @@ rotation–translation trade-offs are as easy to follow as any other direction).
   take both kinds of edges from the render; a structured scan that is sparse in the view (mobile
   LiDAR) takes depth jumps along its scan lines and intensity edges from its own grid image,
   since the render fills the gaps between sparse scan lines with steps that look like edges.
+  Render depth edges also include the near side of *gaps* in the render that have a farther
+  surface across them (``shadow_edges``): a camera beside the station sees, next to each
+  occluder's outline on the side away from the station, background the scanner could not see,
+  so that outline is a gap, not a depth jump. And they are scored at the render's outline, not
+  at the points (``edge_at_outline``: a fixed image offset per point, re-measured every round):
+  the last points of a surface lie on average half a point spacing inside its outline (≈ 1.3 px
+  on the 0.2° grotto at 640 px), while the photo's edge is at the outline. With a 0.2° grotto
+  scan (denser than the photo) the points inside the outlines, and one of the pillar's two
+  outlines missing, pulled the pose sideways: 0.24° / 14.5 mm from the true pose, the edge term
+  alone 0.40°; now 0.027° / 1.4 mm (edge term alone 0.08°); over 3 scenes × 2 photos 0.03–0.09°,
+  as with the 0.4° scan (0.05–0.08°).
 * **Combined**: ``S = w_mi · MI / se_mi + w_edge · edge / se_edge``, each term in units of its
   sampling standard error at the round's start (``normalize_terms``), so a term on few points
   weighs less.
@@ -154,6 +165,9 @@ class DirectConfig:
     mi_jump_ratio: float = 0.03  # MI points are kept clear of relative depth jumps above this (dense scans) ...
     mi_edge_clearance_px: float = 0.0  # ... by this many px of the level (0: off)
     depth_edge_radius: int = 2  # neighbourhood (px of the render) searched for the jump
+    shadow_edges: bool = True  # render depth edges: also the near side of uncovered gaps (scan shadows) ...
+    shadow_edge_width: float = 0.1  # ... at most this fraction of the image width wide
+    edge_at_outline: bool = True  # render depth edges are scored at the outline, not at the point inside it
     depth_edges: str = "auto"  # auto | render | grid (range jumps along the scan lines of a structured scan)
     sparse_density: float = 0.25  # visible points per covered render pixel below which a scan counts as sparse
     grid_intensity_edges: bool = True  # sparse structured scans: intensity edges from the scan's grid image
@@ -538,6 +552,8 @@ class _Points:
     n_depth_edges: int
     n_intensity_edges: int
     covered_px: float = 0.0  # pixels of ``camera`` the visible points cover (render coverage, scaled)
+    edge_off: np.ndarray | None = None  # (N, 2) px of ``camera``: depth-edge point → the outline it marks
+    off_width: int = 0  # width (px) of the camera ``edge_off`` is measured in
 
 
 def _point_intensity(scan) -> np.ndarray | None:
@@ -624,15 +640,75 @@ def _grid_intensity_edges(scan, inten: np.ndarray) -> np.ndarray:
     return out
 
 
+def _shadow_edge_weights(depth: np.ndarray, valid: np.ndarray, ratio: float, max_px: float) -> np.ndarray:
+    """Depth-edge weights (H, W) of the covered pixels on the near side of an uncovered gap of the render.
+
+    Seen from a camera away from the station, every occluder hides, next to its outline on the side away
+    from the station, a strip of background the scanner could not see (its scan shadow): the render shows
+    a gap there, not a depth jump, so only the occluder's other outline counted as a depth edge and the
+    edge term pulled the points sideways. A covered pixel bordering a gap (at most ``max_px`` wide along
+    its row or column) is an occluding outline when the surface across the gap is farther by more than
+    ``ratio``. The far end of a shadow (the background seen again), gaps that reach the image border and
+    the ends of the coverage are not edges.
+    """
+    h, w = depth.shape
+    across = np.zeros((h, w), np.float32)
+    for D, H, A in ((depth, ~valid, across), (depth.T, ~valid.T, across.T)):  # along rows, then columns
+        P = np.zeros((H.shape[0], H.shape[1] + 2), np.int8)
+        P[:, 1:-1] = H
+        d = np.diff(P, axis=1)
+        st = np.argwhere(d == 1)  # gap starts at column c: its near border is c − 1
+        en = np.argwhere(d == -1)  # gap ends at column c − 1: its far border is c
+        if not len(st):
+            continue
+        r, a, b = st[:, 0], st[:, 1] - 1, en[:, 1]
+        ok = (a >= 0) & (b < H.shape[1]) & (b - a - 1 <= max_px)
+        r, a, b = r[ok], a[ok], b[ok]
+        np.maximum.at(A, (r, a), D[r, b])
+        np.maximum.at(A, (r, b), D[r, a])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        jump = np.where(valid & (across > 0), (across - depth) / np.maximum(depth, 1e-6), 0.0)
+    return np.clip((jump - ratio) / ratio, 0.0, 1.0).astype(np.float32)
+
+
+def _outline_offsets(far: np.ndarray, uv: np.ndarray, max_px: float = 3.0) -> np.ndarray:
+    """Image offsets (N, 2) from depth-edge points at pixels ``uv`` of a render to the outline they are next to.
+
+    The last scan point on the near side of an outline lies on average half a point spacing inside it
+    (more at grazing outlines, ~1.3 px on the 0.2° grotto at 640 px), and the band of pixels that marks
+    depth-edge points adds to that; the photo's edge is at the outline. The render's outline (its splats
+    close the gaps between the points) is the boundary of ``far`` (gaps and pixels behind a jump): the
+    offset goes to the midpoint between the nearest ``far`` pixel and its neighbour on the point's side.
+    Offsets longer than ``max_px`` (no outline near the point) are 0.
+    """
+    h, w = far.shape
+    if not far.any() or len(uv) == 0:
+        return np.zeros((len(uv), 2))
+    dist, lab = cv2.distanceTransformWithLabels((~far).astype(np.uint8), cv2.DIST_L2, 5,
+                                                labelType=cv2.DIST_LABEL_PIXEL)
+    fy, fx = np.nonzero(far)  # label k (1-based) ↔ the k-th zero pixel in row-major order
+    ij = np.clip(np.round(np.nan_to_num(uv, nan=-1.0)).astype(np.int64), 0, [w - 1, h - 1])
+    k = lab[ij[:, 1], ij[:, 0]].astype(np.int64) - 1
+    q = np.stack([fx[np.clip(k, 0, len(fx) - 1)], fy[np.clip(k, 0, len(fx) - 1)]], axis=1).astype(np.float64)
+    d = q - uv
+    n = np.linalg.norm(d, axis=1)
+    step = np.where(np.abs(d[:, 0]) >= np.abs(d[:, 1]), np.abs(d[:, 0]), np.abs(d[:, 1]))
+    off = d * np.clip(1.0 - 0.5 / np.maximum(step, 1e-9), 0.0, None)[:, None]  # half a pixel back from q's centre
+    bad = (k < 0) | ~np.isfinite(n) | (np.linalg.norm(off, axis=1) > max_px)
+    off[bad] = 0.0
+    return off
+
+
 def _select_points(scan, offset, camera: Camera, mesh, cfg: DirectConfig, rng, bins: int,
                    margin: float = 0.0, max_points: int | None = None, lev: int = 0) -> _Points:
     """Visible points (from a render at ``camera``), their intensity bins and edge weights.
 
     Points that project within ``margin`` px of the image border are left out. Depth edges come from
-    the render's depth map (dense scans) or, for a structured scan that is sparse in this view (fewer
-    visible points than ``sparse_density`` per render pixel, e.g. mobile LiDAR), from range jumps
-    along its scan lines: the render fills the gaps between sparse scan lines with steps that would
-    look like edges.
+    the render's depth map (dense scans: relative depth jumps and the near side of gaps with a farther
+    surface across them, each point with its image offset to the outline it marks) or, for a structured
+    scan that is sparse in this view (fewer visible points than ``sparse_density`` per render pixel,
+    e.g. mobile LiDAR), from range jumps along its scan lines: the render fills the gaps between sparse
+    scan lines with steps that would look like edges.
     """
     from .render import render_pinhole
 
@@ -660,6 +736,7 @@ def _select_points(scan, offset, camera: Camera, mesh, cfg: DirectConfig, rng, b
         raise InputError("depth_edges='grid' needs a structured scan (row/column grid)", field="depth_edges")
     wd_vis = np.zeros(n_vis, np.float32)
     wi_vis = np.zeros(n_vis, np.float32)
+    off_vis = None
     ratio = cfg.depth_edge_ratio
     if mode == "grid" and cfg.depth_edge_weighting == "jump":  # Levinson & Thrun: √(range jump) on the near side
         jump = _grid_depth_jumps(scan, absolute=True)[vis]
@@ -680,9 +757,18 @@ def _select_points(scan, offset, camera: Camera, mesh, cfg: DirectConfig, rng, b
             jump = np.where(valid, (dmax + dmin - 2 * depth) / np.maximum(depth, 1e-6), 0.0)
         w_depth = np.clip((jump - ratio) / ratio, 0.0, 1.0).astype(np.float32)
         w_depth[~valid] = 0
+        if cfg.shadow_edges:  # occluding contours against the scan's shadow (uncovered pixels behind them)
+            w_depth = np.maximum(w_depth, _shadow_edge_weights(depth, valid, ratio, cfg.shadow_edge_width * rc.width))
         wd = np.zeros(len(scan.xyz), np.float32)
         np.maximum.at(wd, idx_map[valid], w_depth[valid])
         wd_vis = wd[vis]
+        if cfg.edge_at_outline and (wd_vis > 0).any():
+            # the far side of the outlines: gaps and pixels beyond a jump from a nearer neighbour
+            with np.errstate(over="ignore", invalid="ignore"):
+                far = ~valid | (depth > dmin * (1.0 + ratio))
+            off_vis = np.zeros((n_vis, 2))
+            sel_e = np.flatnonzero(wd_vis > 0)
+            off_vis[sel_e] = _outline_offsets(far, rc.project(scan.xyz[vis[sel_e]])) * (camera.width / rc.width)
     # intensity edges of the render (dense scans; inside the covered area: coverage borders are not edges)
     if not sparse and cfg.intensity_edge_weight > 0:
         img = r.image if r.image.ndim == 2 else r.image.mean(axis=2)
@@ -775,8 +861,11 @@ def _select_points(scan, offset, camera: Camera, mesh, cfg: DirectConfig, rng, b
     zs = r.depth.ravel()[pix]
     kind = np.where(wd_vis >= wi_vis, 1, 2).astype(np.int8)
     kind[ew == 0] = 0
+    if off_vis is not None:  # intensity edges stay at their points
+        off_vis[wi_vis > wd_vis] = 0.0
     return _Points(X, a_bin[keep], ew[keep], kind[keep], remap[mi_all], remap[edge_all], float(np.median(zs)), n_vis,
-                   n_de, n_ie, float(valid.sum()) * npx / float(rc.width * rc.height))
+                   n_de, n_ie, float(valid.sum()) * npx / float(rc.width * rc.height),
+                   None if off_vis is None else off_vis[keep], camera.width)
 
 
 # ============================================================================ objective
@@ -885,6 +974,10 @@ class _Objective:
         self.use_edge = "edge" in cfg.terms and len(pts.edge_idx) >= max(10, cfg.min_points // 4) and w_edge > 0
         ew = pts.edge_w[pts.edge_idx]
         self.ew = ew / ew.sum() if len(ew) and ew.sum() > 0 else ew
+        # the edge samples' offsets from their points, px of this level (None: at the points)
+        self.e_off = None
+        if pts.edge_off is not None and len(pts.edge_idx):
+            self.e_off = pts.edge_off[pts.edge_idx] * (cam_level.width / max(pts.off_width, 1))
         self.n_eval = 0
         self.se = self._standard_errors() if cfg.normalize_terms else {"mi": cfg.mi_scale, "edge": 1.0}
         self.w_mi = w_mi / self.se["mi"] if self.use_mi else 0.0
@@ -900,7 +993,8 @@ class _Objective:
             pmi = _pmi(self.pts.a_bin[mi_i], vals[mi_i, 0], self.bins)
             se["mi"] = max(float(np.std(pmi)) / math.sqrt(len(pmi)), 1e-6)
         if self.use_edge:
-            e = vals[self.pts.edge_idx, 3]
+            e_uv = uv[self.pts.edge_idx] + (self.e_off if self.e_off is not None else 0.0)
+            e = _sample(self.L.stack, e_uv)[:, 3]
             m = float((self.ew * e).sum())
             var = float((self.ew * (e - m) ** 2).sum())
             n_eff = 1.0 / max(float((self.ew**2).sum()), 1e-12)
@@ -939,15 +1033,21 @@ class _Objective:
                     contrib[mi_i] += c
         if self.use_edge:
             e_i = self.pts.edge_idx
-            v = self.ew * bw[e_i]
+            if self.e_off is not None:  # depth edges are scored at their outlines (a fixed image offset)
+                uv_e = uv[e_i] + self.e_off
+                vals_e = _sample(self.L.stack, uv_e)
+                bw_e, dbw_e = _border_weights(uv_e, w, h, self.cfg.border_ramp_px)
+            else:
+                vals_e, bw_e, dbw_e = vals[e_i], bw[e_i], dbw[e_i]
+            v = self.ew * bw_e
             vs = float(v.sum())
-            E = vals[e_i, 3]
+            E = vals_e[:, 3]
             edge = float((v * E).sum() / vs) if vs > 0 else 0.0
             terms["edge"] = edge
             S += self.w_edge * edge
             if grad and vs > 0:
-                gu = (v * vals[e_i, 4] + self.ew * dbw[e_i, 0] * (E - edge)) / vs
-                gv = (v * vals[e_i, 5] + self.ew * dbw[e_i, 1] * (E - edge)) / vs
+                gu = (v * vals_e[:, 4] + self.ew * dbw_e[:, 0] * (E - edge)) / vs
+                gv = (v * vals_e[:, 5] + self.ew * dbw_e[:, 1] * (E - edge)) / vs
                 c = self.w_edge * (gu[:, None] * J[e_i, 0, :] + gv[:, None] * J[e_i, 1, :])
                 g += c.sum(axis=0)
                 if per_point:
@@ -1402,6 +1502,8 @@ def draw_overlay(photo, scan, camera: Camera, *, mesh=None, config: DirectConfig
     pts = _select_points(scan, offset, camera, mesh, cfg, np.random.default_rng(cfg.seed), cfg.bins)
     if len(pts.X):
         uv = camera.project(pts.X + offset)
+        if pts.edge_off is not None:  # depth edges where they are scored: at their outlines
+            uv = uv + pts.edge_off
         e = pts.edge_idx
         ok = np.isfinite(uv[e]).all(axis=1)
         e = e[ok]

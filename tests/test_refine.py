@@ -72,6 +72,23 @@ def test_inverse_distance_transform_is_a_monotone_basin():
     assert np.all(np.diff(prof) <= 0) and prof[-1] == pytest.approx((2.0 / 3.0) * 0.9**20, rel=1e-4)
 
 
+def test_scan_shadow_outlines_are_depth_edges_and_scored_at_the_outline():
+    """An occluder seen from beside the station hides a strip the scanner did not see (a gap in the render, not a
+    depth jump): its outline on that side is a depth edge; the far end of the gap is not. Edge points inside an
+    outline are scored at it (the midpoint between the last covered pixel and the first far one)."""
+    from photoreg.refine import _outline_offsets, _shadow_edge_weights
+
+    depth = np.full((20, 40), 4.0, np.float32)  # wall at 4 m, occluder at 2 m in columns 10…19, shadow in 20…29
+    depth[:, 10:20] = 2.0
+    valid = np.ones(depth.shape, bool)
+    valid[:, 20:30] = False
+    depth[~valid] = 0
+    w = _shadow_edge_weights(depth, valid, 0.08, 48)
+    assert np.all(w[:, 19] == 1.0) and np.count_nonzero(w) == 20  # the occluder's side only, not column 30
+    off = _outline_offsets(~valid, np.array([[18.6, 5.0], [19.3, 7.0], [5.0, 5.0]]))
+    np.testing.assert_allclose(off, [[0.9, 0.0], [0.2, 0.0], [0.0, 0.0]], atol=1e-9)  # no outline within 3 px: 0
+
+
 # ----------------------------------------------------------------------------- synthetic grotto
 @pytest.mark.parametrize("seed", [7, 3])
 def test_grotto_converges_from_3deg_10cm_with_unlike_intensity(grotto, seed):
@@ -98,6 +115,24 @@ def test_grotto_converges_from_3deg_10cm_with_unlike_intensity(grotto, seed):
     assert rot <= 5 * np.linalg.norm(res.std_angles_deg) and ctr <= 5 * np.linalg.norm(res.std_center)
     d = res.to_dict()
     assert d["converged"] is True and d["camera"]["width"] == 640 and len(d["std_center_m"]) == 3
+
+
+def test_dense_scan_is_as_precise_as_the_sparse_one():
+    """A 0.2° scan (≈ 2 points per px of the 640×480 photo: depth and intensity edges from the render), from the
+    true pose. Measured on grotto seeds 0 / 1 / 2 × photos 0, 1: 0.027, 0.079 / 0.048, 0.081 / 0.030, 0.091° (0.4°
+    scan: 0.061, 0.048 / 0.064, 0.079 / 0.067, 0.071°). It was 0.24° / 14.5 mm on this photo (0.13° and 0.18° on
+    photo 0 of seeds 1, 2) when the render's depth edges were scored at the points (≈ 1.3 px inside the outlines)
+    and the outlines against the scan shadow were missing: the edge term pulled the pillar's points sideways
+    (edge term alone: 0.40°, now 0.08°)."""
+    from photoreg.synthetic import make_grotto
+
+    g = make_grotto(0, n_photos=2, photo_size=(640, 480), scan_step_deg=0.2, intensity_mode="nonmonotone")
+    cam = g.cameras[0]
+    res = refine_direct(g.photos[0], g.scan, cam, config=DirectConfig(search_deg=0))
+    rot, ctr = res.camera.pose_error(cam)
+    assert res.converged, res.reason
+    assert res.n_edge_points > 10000  # the dense path: intensity edges of the render
+    assert rot < 0.08 and ctr < 0.005, res.summary()
 
 
 def test_assessment_accepts_the_true_pose_and_rejects_a_wrong_one(grotto):
