@@ -13,8 +13,11 @@ float32 copy, spacing and footprint basis, cached per scan) is timed separately.
     .venv/bin/python tools/bench_render.py --quick    # 1 M points, 972 × 648 (same points per pixel)
 
 Both are timed in wall-clock and in process CPU time (best of ``--repeat`` interleaved runs each).
-Our kernels run on ``--threads`` threads (default: all cores); Open3D's projection is single-threaded
-here. On a loaded machine the CPU-time ratio is the steadier figure.
+Our kernels run on ``--threads`` threads (default: all cores); Open3D uses its own thread pool.
+Measured on a 2-core machine, Open3D's projection is much slower on two threads than on one
+(0.56–0.71 s wall, 1.2–1.4 s CPU, against 0.17 s on one core: its parallel z-buffer contends), and
+on a loaded machine it runs as if on one core. For the per-core comparison run the whole benchmark
+on one core: ``taskset -c 0 .venv/bin/python tools/bench_render.py --threads 1``.
 
 Last lines: ``render (cpu): ours <x> s, open3d <y> s, ratio <y/x>`` and
 ``render: ours <x> s, open3d <y> s, ratio <y/x>`` (wall).
