@@ -58,6 +58,7 @@ __all__ = [
     "Resection",
     "LocateConfig",
     "edge_distance",
+    "clear_of_depth_edges",
     "dlt",
     "planarity",
     "resect",
@@ -1174,6 +1175,14 @@ def edge_distance(render) -> np.ndarray:
     return cv2.distanceTransform((~edge).astype(np.uint8), cv2.DIST_L2, 3)
 
 
+def clear_of_depth_edges(render, pts, clearance: float) -> np.ndarray:
+    """Boolean mask: render pixel coordinates ``pts`` (N, 2) at least ``clearance`` px from a depth edge."""
+    ij = np.round(np.asarray(pts, np.float64).reshape(-1, 2)).astype(np.int64)
+    ij[:, 0] = np.clip(ij[:, 0], 0, render.width - 1)
+    ij[:, 1] = np.clip(ij[:, 1], 0, render.height - 1)
+    return edge_distance(render)[ij[:, 1], ij[:, 0]] >= clearance
+
+
 def _pixel_motion(a: Camera, b: Camera, X) -> float:
     ua, ub = a.project(X), b.project(X)
     d = np.linalg.norm(ua - ub, axis=1)
@@ -1272,10 +1281,7 @@ def locate_photo(photo, scan, *, init: Camera | None = None, intrinsics: Camera 
                 m = match_images(gray, rimg, mask_b=render.mask, config=mcfg)
             elif cfg.edge_clearance_px != 0:
                 clear = gcfg.ncc_template // 2 if cfg.edge_clearance_px is None else cfg.edge_clearance_px
-                ij = np.round(m.pts_b).astype(np.int64)
-                ij[:, 0] = np.clip(ij[:, 0], 0, render.width - 1)
-                ij[:, 1] = np.clip(ij[:, 1], 0, render.height - 1)
-                away = edge_distance(render)[ij[:, 1], ij[:, 0]] >= clear
+                away = clear_of_depth_edges(render, m.pts_b, clear)
                 if away.sum() >= 3 * cfg.resection.min_inliers:
                     edge_dropped = int((~away).sum())
                     m = m.subset(away)

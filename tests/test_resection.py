@@ -24,8 +24,8 @@ from photoreg.resection import (
     LocateConfig,
     ResectionConfig,
     _Problem,
+    clear_of_depth_edges,
     dlt,
-    edge_distance,
     locate_photo,
     overlay_image,
     planarity,
@@ -326,8 +326,7 @@ def _oracle(scene, i: int) -> Camera:
     cfg = MatchConfig.preset("render_locate", verify="none")  # locate_photo's guided rounds, edge clearance too
     m = guided_match(scene.photos[i], rr.image_u8, lambda p: p, search_radius_px=4, mask_b=rr.mask, config=cfg,
                      max_points=CALIBRATED.guided_points)
-    ij = np.clip(np.round(m.pts_b).astype(np.int64), 0, [rr.width - 1, rr.height - 1])
-    m = m.subset(edge_distance(rr)[ij[:, 1], ij[:, 0]] >= cfg.ncc_template // 2)
+    m = m.subset(clear_of_depth_edges(rr, m.pts_b, cfg.ncc_template // 2))
     X = rr.surface_points(m.pts_b)
     ok = np.isfinite(X).all(axis=1)
     return resect(m.pts_a[ok], X[ok], gt.size, camera=gt, config=CALIBRATED.resection).camera
