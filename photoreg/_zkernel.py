@@ -456,7 +456,8 @@ def fill(cand, jbuf, depth, rad, width: int, height: int, steps: int) -> int:
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) the kernels for the argument types renders use.
+    """Compile (or load from numba's cache) the kernels for the argument types renders (and the direct
+    refinement's rotation search) use.
 
     The first compile takes a while (tens of seconds on 2 cores); later processes load the cache.
     Test runs call this once before starting workers, so they do not all compile at once.
@@ -486,3 +487,7 @@ def warm_up() -> None:
             render_panorama(scan, station=np.zeros(3), width=64, height=32)
     finally:
         log.setLevel(level)
+    from ._mikernel import mi_rotations
+
+    mi_rotations(xyz[1:6] + np.array([0.0, 0.0, 5.0]), np.eye(3)[None], cam, np.zeros(5, np.int64),
+                 np.zeros((48, 64), np.float32), 4, 4.0)

@@ -1325,13 +1325,25 @@ def _search_rotation(pyr: PhotoPyramid, scan, offset, mesh, cam: Camera, lev: in
     nr = int(math.ceil(R_px / roll_step))
     roll = np.arange(-nr, nr + 1) * roll_step
     S0, _ = obj.value(np.zeros(pose.k))
-    scores = np.empty((len(ax), len(ax), len(roll)))
-    for i, a in enumerate(ax):
-        for j, b in enumerate(ax):
-            for q, c in enumerate(roll):
-                x = np.zeros(pose.k)
-                x[:3] = (a, b, c)
-                scores[i, j, q] = obj.value(x)[0]
+    if obj.use_mi and not obj.use_edge:  # MI alone (the coarse levels): all cells in one compiled pass
+        from ._mikernel import mi_rotations
+
+        cells = np.stack(np.meshgrid(ax, ax, roll, indexing="ij"), axis=-1).reshape(-1, 3)
+        Rs = np.array([rotation_from_rvec(c * pose.s_r) for c in cells])
+        mi_i = pts.mi_idx
+        Xc0 = (pts.X[mi_i] - pose.C0) @ pose.R0.T
+        mis = mi_rotations(Xc0, Rs, cam_l, pts.a_bin[mi_i], pyr.levels[lev].stack[:, :, 0], cfg.bins,
+                           cfg.border_ramp_px)
+        scores = (obj.w_mi * mis).reshape(len(ax), len(ax), len(roll))
+        _Objective.evaluations += len(cells)  # each cell is one evaluation of the objective's value
+    else:
+        scores = np.empty((len(ax), len(ax), len(roll)))
+        for i, a in enumerate(ax):
+            for j, b in enumerate(ax):
+                for q, c in enumerate(roll):
+                    x = np.zeros(pose.k)
+                    x[:3] = (a, b, c)
+                    scores[i, j, q] = obj.value(x)[0]
     # local maxima of the grid, best first
     from scipy.ndimage import maximum_filter
 

@@ -60,6 +60,33 @@ def test_projection_jacobian_with_distortion_and_focal():
     np.testing.assert_allclose(pose.camera(x).project(X), uv, atol=1e-9)
 
 
+def test_compiled_rotation_search_scores_equal_the_objective():
+    """The search's compiled MI (one pass per rotation) equals the NumPy objective's MI: distorted
+    camera, rotations up to 6° that move points across the border fade and out of the image."""
+    from photoreg._mikernel import mi_rotations
+    from photoreg.camera import rotation_from_rvec
+    from photoreg.refine import PhotoPyramid, _Objective, _Points
+
+    rng = np.random.default_rng(2)
+    cam = Camera(320, 240, 250, 252, 161, 118, dist=[-0.08, 0.01, 0.001, -0.001, 0.002])
+    X = rng.uniform([-3, -2, 4], [3, 2, 9], (3000, 3))
+    a_bin = rng.integers(0, 16, len(X))
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (240, 320)).astype(np.float32), (0, 0), 3)
+    cfg = DirectConfig(bins=16, mi_highpass_px=0.0)
+    L = PhotoPyramid.for_config(img, 1, cfg).levels[0]
+    pts = _Points(X, a_bin, np.zeros(len(X)), np.zeros(len(X), np.int8), np.arange(len(X)), np.zeros(0, np.int64),
+                  6.0, len(X), 0, 0)
+    pose = _Pose(cam, np.zeros(3), 6.0, refine_focal=False)
+    obj = _Objective(pose, pts, L, cam, cfg, weights=(1.0, 0.0))
+    cells = rng.uniform(-25, 25, (40, 3))
+    Xc0 = (X - pose.C0) @ pose.R0.T
+    got = mi_rotations(Xc0, np.array([rotation_from_rvec(c * pose.s_r) for c in cells]), cam, a_bin,
+                       L.stack[:, :, 0], cfg.bins, cfg.border_ramp_px)
+    want = np.array([obj.value(np.r_[c, 0, 0, 0])[1]["mi"] for c in cells])
+    assert want.std() > 1e-3  # the cells differ: the comparison is not between constants
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-9)
+
+
 def test_inverse_distance_transform_is_a_monotone_basin():
     from photoreg.refine import _idt
 
