@@ -487,7 +487,11 @@ def warm_up() -> None:
             render_panorama(scan, station=np.zeros(3), width=64, height=32)
     finally:
         log.setLevel(level)
-    from ._mikernel import mi_rotations
+    from ._mikernel import points_eval, search_scores
 
-    mi_rotations(xyz[1:6] + np.array([0.0, 0.0, 5.0]), np.eye(3)[None], cam, np.zeros(5, np.int64),
-                 np.zeros((48, 64), np.float32), 4, 4.0)
+    pts = xyz[1:6] + np.array([0.0, 0.0, 5.0])
+    stack = np.zeros((48, 64, 6), np.float32)
+    search_scores(np.eye(3)[None], cam, stack, ramp=4.0, bins=4, Xc_mi=pts, a_bin=np.zeros(5, np.int64), w_mi=1.0,
+                  Xc_edge=pts, edge_w=np.full(5, 0.2), w_edge=1.0)
+    for jac in (True, False):
+        points_eval(pts, np.eye(3), np.zeros(3), cam, 1.0, np.eye(3), 1.0, 1.0, 6, jac, stack, 4.0)

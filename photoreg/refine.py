@@ -971,6 +971,7 @@ class _Objective:
         self.bins = cfg.bins
         w_mi, w_edge = weights if weights is not None else (cfg.w_mi, cfg.w_edge)
         self.use_mi = "mi" in cfg.terms and len(pts.mi_idx) >= cfg.min_points and w_mi > 0
+        self.a_mi = pts.a_bin[pts.mi_idx]
         self.use_edge = "edge" in cfg.terms and len(pts.edge_idx) >= max(10, cfg.min_points // 4) and w_edge > 0
         ew = pts.edge_w[pts.edge_idx]
         self.ew = ew / ew.sum() if len(ew) and ew.sum() > 0 else ew
@@ -1010,17 +1011,21 @@ class _Objective:
         self.n_eval += 1
         _Objective.evaluations += 1
         x = np.asarray(x, dtype=np.float64)
-        uv, J = self.pose.project(self.pts.X, x, self.cam, grad)
-        vals = _sample(self.L.stack, uv)
+        uv, J, vals, bw, dbw = self.points(x, grad)
         h, w = self.L.shape
-        bw, dbw = _border_weights(uv, w, h, self.cfg.border_ramp_px)
         S = 0.0
         g = np.zeros(self.pose.k)
         terms: dict = {}
         contrib = np.zeros((len(uv), self.pose.k)) if per_point else None
-        if self.use_mi:
+        if self.use_mi and not per_point:  # one compiled pass: histogram, then the gradient added to g
+            from ._mikernel import mi_term
+
+            mi, nid = mi_term(self.a_mi, self.pts.mi_idx, vals, bw, dbw, J, self.bins, grad, self.w_mi, g)
+            terms["mi"], terms["nid"] = mi, nid
+            S += self.w_mi * mi
+        elif self.use_mi:
             mi_i = self.pts.mi_idx
-            mi, nid, d = _mi(self.pts.a_bin[mi_i], vals[mi_i, 0], self.bins, grad, bw[mi_i])
+            mi, nid, d = _mi(self.a_mi, vals[mi_i, 0], self.bins, grad, bw[mi_i])
             terms["mi"], terms["nid"] = mi, nid
             S += self.w_mi * mi
             if grad:
@@ -1053,6 +1058,16 @@ class _Objective:
                 if per_point:
                     contrib[e_i] += c
         return S, (g if grad else None), terms, contrib
+
+    def points(self, x, grad: bool):
+        """(uv, ∂uv/∂x or None, samples of the level's stack, border fade, its ∂/∂uv) of all points at ``x``:
+        ``_Pose.project``, ``_sample`` and ``_border_weights`` in one compiled pass."""
+        from ._mikernel import points_eval
+
+        pose = self.pose
+        w_, R, C, ef = pose.unpack(np.asarray(x, dtype=np.float64))
+        return points_eval(self.pts.X, R, C, self.cam, ef, _left_jacobian(w_) * pose.s_r, pose.s_t, pose.s_f, pose.k,
+                           grad, self.L.stack, self.cfg.border_ramp_px)
 
     def fun(self, x):
         S, g, _, _ = self.evaluate(x)
@@ -1325,25 +1340,20 @@ def _search_rotation(pyr: PhotoPyramid, scan, offset, mesh, cam: Camera, lev: in
     nr = int(math.ceil(R_px / roll_step))
     roll = np.arange(-nr, nr + 1) * roll_step
     S0, _ = obj.value(np.zeros(pose.k))
-    if obj.use_mi and not obj.use_edge:  # MI alone (the coarse levels): all cells in one compiled pass
-        from ._mikernel import mi_rotations
+    # all cells in one compiled pass (the objective's value with the start's point set)
+    from ._mikernel import search_scores
 
-        cells = np.stack(np.meshgrid(ax, ax, roll, indexing="ij"), axis=-1).reshape(-1, 3)
-        Rs = np.array([rotation_from_rvec(c * pose.s_r) for c in cells])
-        mi_i = pts.mi_idx
-        Xc0 = (pts.X[mi_i] - pose.C0) @ pose.R0.T
-        mis = mi_rotations(Xc0, Rs, cam_l, pts.a_bin[mi_i], pyr.levels[lev].stack[:, :, 0], cfg.bins,
-                           cfg.border_ramp_px)
-        scores = (obj.w_mi * mis).reshape(len(ax), len(ax), len(roll))
-        _Objective.evaluations += len(cells)  # each cell is one evaluation of the objective's value
-    else:
-        scores = np.empty((len(ax), len(ax), len(roll)))
-        for i, a in enumerate(ax):
-            for j, b in enumerate(ax):
-                for q, c in enumerate(roll):
-                    x = np.zeros(pose.k)
-                    x[:3] = (a, b, c)
-                    scores[i, j, q] = obj.value(x)[0]
+    cells = np.stack(np.meshgrid(ax, ax, roll, indexing="ij"), axis=-1).reshape(-1, 3)
+    Rs = np.array([rotation_from_rvec(c * pose.s_r) for c in cells])
+    mi_i, e_i = pts.mi_idx, pts.edge_idx
+    scores = search_scores(
+        Rs, cam_l, pyr.levels[lev].stack, ramp=cfg.border_ramp_px, bins=cfg.bins,
+        Xc_mi=(pts.X[mi_i] - pose.C0) @ pose.R0.T if obj.use_mi else None,
+        a_bin=pts.a_bin[mi_i] if obj.use_mi else None, w_mi=obj.w_mi,
+        Xc_edge=(pts.X[e_i] - pose.C0) @ pose.R0.T if obj.use_edge else None,
+        edge_w=obj.ew if obj.use_edge else None, edge_off=obj.e_off if obj.use_edge else None,
+        w_edge=obj.w_edge).reshape(len(ax), len(ax), len(roll))
+    _Objective.evaluations += len(cells)  # each cell is one evaluation of the objective's value
     # local maxima of the grid, best first
     from scipy.ndimage import maximum_filter
 

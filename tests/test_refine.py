@@ -61,9 +61,10 @@ def test_projection_jacobian_with_distortion_and_focal():
 
 
 def test_compiled_rotation_search_scores_equal_the_objective():
-    """The search's compiled MI (one pass per rotation) equals the NumPy objective's MI: distorted
-    camera, rotations up to 6° that move points across the border fade and out of the image."""
-    from photoreg._mikernel import mi_rotations
+    """The search's compiled scores (one pass per rotation) equal the NumPy objective's value, MI and edge
+    terms with outline offsets: distorted camera, rotations up to 6° that move points across the border
+    fade and out of the image."""
+    from photoreg._mikernel import search_scores
     from photoreg.camera import rotation_from_rvec
     from photoreg.refine import PhotoPyramid, _Objective, _Points
 
@@ -74,17 +75,70 @@ def test_compiled_rotation_search_scores_equal_the_objective():
     img = cv2.GaussianBlur(rng.uniform(0, 255, (240, 320)).astype(np.float32), (0, 0), 3)
     cfg = DirectConfig(bins=16, mi_highpass_px=0.0)
     L = PhotoPyramid.for_config(img, 1, cfg).levels[0]
-    pts = _Points(X, a_bin, np.zeros(len(X)), np.zeros(len(X), np.int8), np.arange(len(X)), np.zeros(0, np.int64),
-                  6.0, len(X), 0, 0)
+    e_idx = np.arange(0, len(X), 3)
+    pts = _Points(X, a_bin, rng.uniform(0.1, 1.0, len(X)), np.ones(len(X), np.int8), np.arange(len(X)), e_idx,
+                  6.0, len(X), len(e_idx), 0, edge_off=rng.uniform(-2, 2, (len(X), 2)), off_width=320)
     pose = _Pose(cam, np.zeros(3), 6.0, refine_focal=False)
-    obj = _Objective(pose, pts, L, cam, cfg, weights=(1.0, 0.0))
     cells = rng.uniform(-25, 25, (40, 3))
-    Xc0 = (X - pose.C0) @ pose.R0.T
-    got = mi_rotations(Xc0, np.array([rotation_from_rvec(c * pose.s_r) for c in cells]), cam, a_bin,
-                       L.stack[:, :, 0], cfg.bins, cfg.border_ramp_px)
-    want = np.array([obj.value(np.r_[c, 0, 0, 0])[1]["mi"] for c in cells])
-    assert want.std() > 1e-3  # the cells differ: the comparison is not between constants
-    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-9)
+    Rs = np.array([rotation_from_rvec(c * pose.s_r) for c in cells])
+    Xc = (X - pose.C0) @ pose.R0.T
+    for weights in ((1.0, 0.0), (1.0, 1.0), (0.0, 1.0)):
+        obj = _Objective(pose, pts, L, cam, cfg, weights=weights)
+        got = search_scores(Rs, cam, L.stack, ramp=cfg.border_ramp_px, bins=cfg.bins, Xc_mi=Xc, a_bin=a_bin,
+                            w_mi=obj.w_mi, Xc_edge=Xc[e_idx], edge_w=obj.ew, edge_off=obj.e_off, w_edge=obj.w_edge)
+        want = np.array([obj.value(np.r_[c, 0, 0, 0])[0] for c in cells])
+        assert want.std() > 1e-3 * np.abs(want).max()  # the cells differ: not a comparison of constants
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-9)
+
+
+def test_compiled_point_pass_equals_the_numpy_model():
+    """The objective's compiled pass (projection, Jacobian with distortion and focal, bilinear samples,
+    border fade) equals _Pose.project, _sample and _border_weights, points inside, on and off the border."""
+    from photoreg.refine import PhotoPyramid, _border_weights, _Objective, _Points, _sample
+
+    rng = np.random.default_rng(3)
+    cam = Camera(320, 240, 250, 252, 161, 118, dist=[-0.08, 0.01, 0.001, -0.001, 0.002], t=[0.1, 0.0, 0.3])
+    X = rng.uniform([-4, -3, 4], [4, 3, 9], (2000, 3))
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (240, 320)).astype(np.float32), (0, 0), 2)
+    cfg = DirectConfig(refine_focal=True)
+    L = PhotoPyramid.for_config(img, 1, cfg).levels[0]
+    pts = _Points(X, np.zeros(len(X), np.int64), np.zeros(len(X)), np.zeros(len(X), np.int8), np.arange(len(X)),
+                  np.zeros(0, np.int64), 6.0, len(X), 0, 0)
+    pose = _Pose(cam, np.zeros(3), 6.0, refine_focal=True)
+    obj = _Objective(pose, pts, L, cam, cfg, weights=(1.0, 0.0))
+    for x in (np.zeros(7), rng.standard_normal(7) * 4):
+        uv, J, vals, bw, dbw = obj.points(x, True)
+        uv_r, J_r = pose.project(X, x, cam, True)
+        bw_r, dbw_r = _border_weights(uv_r, 320, 240, cfg.border_ramp_px)
+        assert 0 < (bw_r == 0).sum() and 0 < ((bw_r > 0) & (bw_r < 1)).sum()  # the border cases occur
+        np.testing.assert_allclose(uv, uv_r, atol=1e-9)
+        np.testing.assert_allclose(J, J_r, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(vals, _sample(L.stack, uv_r), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(bw, bw_r, atol=1e-9)
+        np.testing.assert_allclose(dbw, dbw_r, atol=1e-9)
+
+
+
+def test_compiled_objective_equals_the_per_point_numpy_path(grotto):
+    """S and ∇S of the compiled evaluation (MI histogram and gradient in one pass) equal the NumPy path
+    that also returns per-point contributions (used by the uncertainty), on the grotto's real point set."""
+    from photoreg.refine import PhotoPyramid, _Objective, _select_points
+    from photoreg.render import prepare_scan
+
+    cfg = DirectConfig()
+    cam = perturb_camera(grotto.cameras[0], 1.0, 0.03, np.random.default_rng(4))
+    offset = prepare_scan(grotto.scan).offset
+    pts = _select_points(grotto.scan, offset, cam, None, cfg, np.random.default_rng(0), cfg.bins)
+    level = PhotoPyramid.for_config(grotto.photos[0], 1, cfg).levels[0]
+    obj = _Objective(_Pose(cam, offset, pts.z_med, False), pts, level, cam, cfg)
+    assert obj.use_mi and obj.use_edge and len(pts.mi_idx) > 5000
+    for x in (np.zeros(6), np.array([1.5, -2.0, 0.7, 1.0, -0.5, 2.0])):
+        S, g, terms, _ = obj.evaluate(x)
+        S_r, g_r, terms_r, contrib = obj.evaluate(x, per_point=True)
+        # (NumPy bins the float32 samples in float32: agreement to float32 rounding)
+        assert S == pytest.approx(S_r, rel=1e-7) and terms["mi"] == pytest.approx(terms_r["mi"], rel=1e-6)
+        np.testing.assert_allclose(g, g_r, rtol=1e-6, atol=1e-6 * np.abs(g_r).max())
+        np.testing.assert_allclose(contrib.sum(axis=0), g_r, rtol=1e-9, atol=1e-9)
 
 
 def test_inverse_distance_transform_is_a_monotone_basin():
