@@ -20,19 +20,27 @@ from ._zkernel import _LOCK
 
 
 @njit(cache=True, nogil=True)
-def _mi_of_hist(hist, bins, nbp, wsum):
+def _mi_of_hist(hist, bins, nbp, wsum, pmi):
+    """MI (nats) and joint entropy of the weighted joint histogram; fills ``pmi`` (if not empty) with the
+    pointwise MI of each cell (0 where empty), as refine._mi."""
     if wsum <= 0:
-        return 0.0
+        return 0.0, 0.0
     pa = np.zeros(bins)
     pb = np.zeros(nbp)
+    for i in range(bins):
+        for j in range(nbp):
+            pij = hist[i * nbp + j] / wsum
+            pa[i] += pij
+            pb[j] += pij
     h_ab = 0.0
     for i in range(bins):
         for j in range(nbp):
-            p = hist[i * nbp + j] / wsum
-            if p > 0:
-                h_ab -= p * math.log(p)
-                pa[i] += p
-                pb[j] += p
+            pij = hist[i * nbp + j] / wsum
+            if pij > 0:
+                lp = math.log(pij)
+                h_ab -= pij * lp
+                if pmi.shape[0]:
+                    pmi[i * nbp + j] = lp - math.log(pb[j]) - math.log(pa[i])
     h_a = 0.0
     for i in range(bins):
         if pa[i] > 0:
@@ -41,7 +49,42 @@ def _mi_of_hist(hist, bins, nbp, wsum):
     for j in range(nbp):
         if pb[j] > 0:
             h_b -= pb[j] * math.log(pb[j])
-    return h_a + h_b - h_ab
+    return h_a + h_b - h_ab, h_ab
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _window(b, bins):
+    """Cubic B-spline Parzen window of a photo value ``b`` (as refine._mi): the first of its 4 histogram
+    columns (padded axis), the 4 weights and their derivatives with respect to the bin position."""
+    t = min(max(b, 0.0), 1.0) * (bins - 1)
+    i0 = math.floor(t)
+    fr = t - i0
+    f2 = fr * fr
+    f3 = f2 * fr
+    gg = 1.0 - fr
+    return (int(i0) + 1, gg * gg * gg / 6.0, (3 * f3 - 6 * f2 + 4) / 6.0, (-3 * f3 + 3 * f2 + 3 * fr + 1) / 6.0,
+            f3 / 6.0, -0.5 * gg * gg, 1.5 * f2 - 2 * fr, -1.5 * f2 + fr + 0.5, 0.5 * f2)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _vote(hist, row, b, bins, nbp, wt):
+    """Adds the Parzen window of photo value ``b``, weight ``wt``, to row ``row`` (intensity bin) of ``hist``."""
+    c0, w0, w1, w2, w3, _, _, _, _ = _window(b, bins)
+    base = row * nbp + c0
+    hist[base] += wt * w0
+    hist[base + 1] += wt * w1
+    hist[base + 2] += wt * w2
+    hist[base + 3] += wt * w3
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _distort(xn, yn, k1, k2, p1, p2, k3):
+    """OpenCV's radial-tangential model (as Camera.project): (r², radial factor, distorted x, y)."""
+    r2 = xn * xn + yn * yn
+    s = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = xn * s + 2.0 * p1 * xn * yn + p2 * (r2 + 2.0 * xn * xn)
+    yd = yn * s + p1 * (r2 + 2.0 * yn * yn) + 2.0 * p2 * xn * yn
+    return r2, s, xd, yd
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -49,12 +92,7 @@ def _project_rotated(R, x0, y0, z0, fx, fy, cx, cy, k1, k2, p1, p2, k3):
     X = R[0, 0] * x0 + R[0, 1] * y0 + R[0, 2] * z0
     Y = R[1, 0] * x0 + R[1, 1] * y0 + R[1, 2] * z0
     Z = max(R[2, 0] * x0 + R[2, 1] * y0 + R[2, 2] * z0, 1e-9)
-    xn = X / Z
-    yn = Y / Z
-    r2 = xn * xn + yn * yn
-    s = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = xn * s + 2.0 * p1 * xn * yn + p2 * (r2 + 2.0 * xn * xn)
-    yd = yn * s + p1 * (r2 + 2.0 * yn * yn) + 2.0 * p2 * xn * yn
+    _, _, xd, yd = _distort(X / Z, Y / Z, k1, k2, p1, p2, k3)
     return fx * xd + cx, fy * yd + cy
 
 
@@ -66,13 +104,18 @@ def _fade(u, v, w, h, ramp):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _bilinear(img, u, v, umax, vmax):
+def _cell(u, v, umax, vmax):
+    """The interpolation cell of (u, v) clamped to the image (as refine._sample): corner and float32 fractions."""
     uc = min(max(u, 0.0), umax)
     vc = min(max(v, 0.0), vmax)
     iu = int(uc)
     iv = int(vc)
-    fu = np.float32(uc - iu)
-    fv = np.float32(vc - iv)
+    return iu, iv, np.float32(uc - iu), np.float32(vc - iv)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _bilinear(img, u, v, umax, vmax):
+    iu, iv, fu, fv = _cell(u, v, umax, vmax)
     a00 = img[iv, iu]
     top = a00 + (img[iv, iu + 1] - a00) * fu
     a10 = img[iv + 1, iu]
@@ -89,6 +132,7 @@ def _search_scores(Xc0, Rs, fx, fy, cx, cy, dist, a_bin, M, bins, ramp, Xe0, ew,
     nbp = bins + 4
     umax = w - 1.000001
     vmax = h - 1.000001
+    no_pmi = np.zeros(0)
     for g in prange(Rs.shape[0]):
         R = Rs[g]
         hist = np.zeros(bins * nbp)
@@ -99,20 +143,9 @@ def _search_scores(Xc0, Rs, fx, fy, cx, cy, dist, a_bin, M, bins, ramp, Xe0, ew,
             if not bw > 0:
                 continue
             b = _bilinear(M, u, v, umax, vmax)  # as refine._sample (float32 interpolation)
-            # cubic B-spline Parzen window on the photo axis (as refine._mi)
-            t = min(max(b, 0.0), 1.0) * (bins - 1)
-            i0 = math.floor(t)
-            fr = t - i0
-            f2 = fr * fr
-            f3 = f2 * fr
-            gg = 1.0 - fr
-            base = a_bin[p] * nbp + int(i0) + 1
-            hist[base] += bw * (gg * gg * gg / 6.0)
-            hist[base + 1] += bw * ((3 * f3 - 6 * f2 + 4) / 6.0)
-            hist[base + 2] += bw * ((-3 * f3 + 3 * f2 + 3 * fr + 1) / 6.0)
-            hist[base + 3] += bw * (f3 / 6.0)
+            _vote(hist, a_bin[p], b, bins, nbp, bw)
             wsum += bw
-        score = w_mi * _mi_of_hist(hist, bins, nbp, wsum) if w_mi != 0 else 0.0
+        score = w_mi * _mi_of_hist(hist, bins, nbp, wsum, no_pmi)[0] if w_mi != 0 else 0.0
         # edge term: the weighted mean of the edge map at the edge points (their outline offsets added)
         vs = 0.0
         ve = 0.0
@@ -175,10 +208,7 @@ def _points_eval(X, R, C, fx, fy, cx, cy, dist, Jl, s_t, s_f, k, jac, stack, ram
         z = max(X2, 1e-9)
         xn = X0 / z
         yn = X1 / z
-        r2 = xn * xn + yn * yn
-        s = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = xn * s + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
-        yd = yn * s + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
+        r2, s, xd, yd = _distort(xn, yn, k1, k2, p1, p2, k3)
         u = fx * xd + cx
         v = fy * yd + cy
         uv[i, 0] = u
@@ -208,12 +238,7 @@ def _points_eval(X, R, C, fx, fy, cx, cy, dist, Jl, s_t, s_f, k, jac, stack, ram
                 J[i, 0, 6] = fx * xd * s_f
                 J[i, 1, 6] = fy * yd * s_f
         # bilinear samples of all channels (float32 interpolation, as refine._sample)
-        uc = min(max(u, 0.0), umax)
-        vc = min(max(v, 0.0), vmax)
-        iu = int(uc)
-        iv = int(vc)
-        fu = np.float32(uc - iu)
-        fv = np.float32(vc - iv)
+        iu, iv, fu, fv = _cell(u, v, umax, vmax)
         for c in range(nc):
             a = stack[iv, iu, c]
             top = a + (stack[iv, iu + 1, c] - a) * fu
@@ -267,47 +292,12 @@ def _mi_term(a_bin, idx, vals, bw, dbw, J, bins, grad, w_mi, g):
     wsum = 0.0
     for q in range(n):
         p = idx[q]
-        t = min(max(np.float64(vals[p, 0]), 0.0), 1.0) * (bins - 1)
-        i0 = math.floor(t)
-        fr = t - i0
-        f2 = fr * fr
-        f3 = f2 * fr
-        gg = 1.0 - fr
-        wp = bw[p]
-        base = a_bin[q] * nbp + int(i0) + 1
-        hist[base] += wp * (gg * gg * gg / 6.0)
-        hist[base + 1] += wp * ((3 * f3 - 6 * f2 + 4) / 6.0)
-        hist[base + 2] += wp * ((-3 * f3 + 3 * f2 + 3 * fr + 1) / 6.0)
-        hist[base + 3] += wp * (f3 / 6.0)
-        wsum += wp
+        _vote(hist, a_bin[q], np.float64(vals[p, 0]), bins, nbp, bw[p])
+        wsum += bw[p]
     if wsum <= 0:
         return 0.0, 1.0
-    pa = np.zeros(bins)
-    pb = np.zeros(nbp)
-    for i in range(bins):
-        for j in range(nbp):
-            pij = hist[i * nbp + j] / wsum
-            hist[i * nbp + j] = pij
-            pa[i] += pij
-            pb[j] += pij
-    h_ab = 0.0
-    h_a = 0.0
-    h_b = 0.0
-    for i in range(bins):
-        if pa[i] > 0:
-            h_a -= pa[i] * math.log(pa[i])
-    for j in range(nbp):
-        if pb[j] > 0:
-            h_b -= pb[j] * math.log(pb[j])
     pmi = np.zeros(bins * nbp)
-    for i in range(bins):
-        for j in range(nbp):
-            pij = hist[i * nbp + j]
-            if pij > 0:
-                lp = math.log(pij)
-                h_ab -= pij * lp
-                pmi[i * nbp + j] = lp - math.log(pb[j]) - math.log(pa[i])
-    mi = h_a + h_b - h_ab
+    mi, h_ab = _mi_of_hist(hist, bins, nbp, wsum, pmi)
     nid = 1.0 - mi / h_ab if h_ab > 0 else 1.0
     if not grad:
         return mi, nid
@@ -315,24 +305,16 @@ def _mi_term(a_bin, idx, vals, bw, dbw, J, bins, grad, w_mi, g):
     for q in range(n):
         p = idx[q]
         b = np.float64(vals[p, 0])
-        t = min(max(b, 0.0), 1.0) * (bins - 1)
-        i0 = math.floor(t)
-        fr = t - i0
-        f2 = fr * fr
-        f3 = f2 * fr
-        gg = 1.0 - fr
-        base = a_bin[q] * nbp + int(i0) + 1
+        c0, w0, w1, w2, w3, d0, d1, d2, d3 = _window(b, bins)
+        base = a_bin[q] * nbp + c0
         L0 = pmi[base]
         L1 = pmi[base + 1]
         L2 = pmi[base + 2]
         L3 = pmi[base + 3]
         db = 0.0
         if b >= 0.0 and b <= 1.0:
-            db = (-0.5 * gg * gg * L0 + (1.5 * f2 - 2 * fr) * L1 + (-1.5 * f2 + fr + 0.5) * L2 + 0.5 * f2 * L3) \
-                * scale * bw[p]
-        pmi_p = (gg * gg * gg / 6.0) * L0 + ((3 * f3 - 6 * f2 + 4) / 6.0) * L1 \
-            + ((-3 * f3 + 3 * f2 + 3 * fr + 1) / 6.0) * L2 + (f3 / 6.0) * L3
-        dwp = (pmi_p - mi) / wsum
+            db = (d0 * L0 + d1 * L1 + d2 * L2 + d3 * L3) * scale * bw[p]
+        dwp = (w0 * L0 + w1 * L1 + w2 * L2 + w3 * L3 - mi) / wsum
         gu = db * vals[p, 1] + dwp * dbw[p, 0]
         gv = db * vals[p, 2] + dwp * dbw[p, 1]
         for c in range(k):
