@@ -409,8 +409,13 @@ class PhotoPyramid:
 
     @staticmethod
     def n_levels_for(shape, coarse_size: int) -> int:
-        w = max(shape[0], shape[1])
-        return max(1, 1 + int(math.floor(math.log2(max(1.0, w / max(16, coarse_size))))))
+        """Levels down to a coarsest level about ``coarse_size`` px wide and at least ¾ of that high (the
+        shorter side): a wide photo (KITTI's 1242 × 375) keeps a coarsest level of 621 × 188 px, not a
+        155 × 47 px strip in which the rotation search finds spurious maxima (measured on KITTI from 2° /
+        20 cm: frame 0 ended 0.14–1.9° off instead of 5–9°); 4:3 and 3:2 photos are unaffected."""
+        c = max(16, coarse_size)
+        ratio = min(max(shape[0], shape[1]) / c, min(shape[0], shape[1]) / (0.75 * c))
+        return max(1, 1 + int(math.floor(math.log2(max(1.0, ratio)))))
 
     def level_camera(self, camera: Camera, lev: int) -> Camera:
         """``camera`` for the image of level ``lev``: cv2.pyrDown centres output pixel i on input pixel 2i."""

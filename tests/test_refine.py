@@ -269,6 +269,9 @@ def test_kitti_never_reports_a_wrong_pose_as_converged(shared_data):
     res = refine_direct(photo, scan, start)
     rot, ctr = res.camera.pose_error(cam)
     assert res.n_points > 1000 and res.n_edge_points > 100  # sparse LiDAR: depth edges from the scan lines
+    # the refinement gets closer than the start: 0.30° here (measured; 0.14–1.9° over 10 starts on this frame),
+    # where a coarsest level of 155 × 47 px (levels by the long side only) sent it 7–9° off
+    assert rot < 1.0, res.summary()
     if res.converged:
         assert rot < 0.3 and ctr < 0.1, res.summary()
     else:
