@@ -75,8 +75,8 @@ refine the full pose with both terms. Each round may move the points by at most 
 **Speed.** The per-point work of each evaluation (projection with its Jacobian, bilinear samples, border
 fade; the MI histogram and its gradient) and the rotation search's grid (one pass per rotation) are
 compiled (numba, :mod:`photoreg._mikernel`; each equals the NumPy model of this module, tested): on
-the grotto a refinement from 3° / 10 cm takes 6.6 s at 1 MP and 9.5 s at 6 MP (``tools/bench_direct.py``;
-15.9 s and 30.1 s in NumPy).
+the grotto a refinement from 3° / 10 cm takes 6.6–6.9 s at 1 MP and 8.4–9.5 s at 6 MP on 2 cores
+(``tools/bench_direct.py``; 15.9 s and 30.1 s in NumPy).
 
 **Trust.** At the final pose, at the finest level used that is at most ``assess_max_width`` px wide
 (so that "1 px" means about the same misalignment relative to the scan's point spacing whatever

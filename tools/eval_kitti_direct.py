@@ -21,7 +21,7 @@ but rotation > 0.3° or centre > 10 cm). ``--overlays DIR`` writes before/after 
 
 Usage::
 
-    .venv/bin/python tools/eval_kitti_direct.py            # 3 frames × 10 starts (≈ 10–20 min on 2 cores)
+    .venv/bin/python tools/eval_kitti_direct.py            # 3 frames × 10 starts (≈ 3 min on 2 cores)
     .venv/bin/python tools/eval_kitti_direct.py --quick    # 1 frame × 2 starts, no baseline (< 1 min)
 
 Last line: ``eval_kitti_direct: ours median <r>° <c> cm (converged a/n, within target b/n, false accepts c),
