@@ -1,12 +1,15 @@
-"""Compiled kernel of the direct refinement (numba): mutual information for many rotations at once.
+"""Compiled kernels of the direct refinement (numba), each equal to the NumPy model in :mod:`photoreg.refine`.
 
-The exhaustive rotation search of :func:`photoreg.refine.refine_direct` scores a grid of a few
-thousand rotations of the camera with one fixed point set. In NumPy each score builds a dozen
-temporary arrays of the point count; here one pass per rotation projects the points (OpenCV
-distortion), fades them at the image border, samples the photo bilinearly and accumulates the joint
-histogram with the cubic B-spline window. Rotations run in parallel; the values equal
-``_mi(a_bin, _sample(M, uv), bins, w=_border_weights(uv))`` of :mod:`photoreg.refine` to float
-rounding (tested).
+* :func:`search_scores`: the exhaustive rotation search scores a grid of a few thousand rotations with
+  one fixed point set, one parallel pass per rotation (projection with OpenCV distortion, border fade,
+  bilinear sample, MI histogram with the cubic B-spline window, edge term with outline offsets). In
+  NumPy each score built a dozen temporary arrays of the point count.
+* :func:`points_eval`: one evaluation's per-point pass (projection, Jacobian, samples of all channels,
+  border fade and its derivative): ``_Pose.project``, ``_sample`` and ``_border_weights``.
+* :func:`mi_term`: the MI histogram, then the analytic gradient added into ∇S (``_mi`` and the chain rule
+  of ``_Objective.evaluate``).
+
+The values agree with the NumPy model to float rounding (tests in ``tests/test_refine.py``).
 """
 
 from __future__ import annotations
