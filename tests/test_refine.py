@@ -278,6 +278,37 @@ def test_kitti_never_reports_a_wrong_pose_as_converged(shared_data):
         assert res.reason
 
 
+def test_locate_cli_takes_a_kitti_scan_and_calibration(shared_data, tmp_path, capsys):
+    """``photoreg locate IMG --scan velodyne/X.bin --init calib/X.txt --refine direct``: the calibration is read
+    as the camera in the LiDAR frame (at the photo's size); the run either writes a camera near the truth or
+    exits 3 with the verdict and writes nothing (from the truth on frame 0: 'not significant', 3.8σ < 5σ)."""
+    import json
+
+    from photoreg.cli import main
+    from photoreg.commands.locate import _read_camera
+    from photoreg.formats.kitti import read_calib
+
+    d = shared_data / "lidar_camera" / "kitti"
+    cam = read_calib(d / "calib" / "000000.txt")
+    got = _read_camera(d / "calib" / "000000.txt", (1242, 375))
+    assert max(got.pose_error(cam)) < 1e-5 and (got.width, got.height, got.fx) == (1242, 375, cam.fx)
+    bad = tmp_path / "calib.txt"
+    bad.write_text("P0: 1 0 0 0 0 1 0 0 0 0 1 0\n")
+    with pytest.raises(InputError, match="P2"):
+        _read_camera(bad, (1242, 375))
+    out = tmp_path / "out"
+    rc = main(["locate", str(d / "image_2" / "000000.png"), "--scan", str(d / "velodyne" / "000000.bin"),
+               "--init", str(d / "calib" / "000000.txt"), "--refine", "direct", "--out", str(out)])
+    text = capsys.readouterr()
+    if rc == 0:
+        c = json.loads((out / "camera.json").read_text())
+        est = Camera.from_dict(c.get("camera", c))
+        assert est.pose_error(cam)[0] < 0.3, est.pose_error(cam)
+    else:
+        assert rc == 3 and "direct refinement" in text.out + text.err
+        assert not out.exists() or not any(out.iterdir())
+
+
 # ----------------------------------------------------------------------------- errors
 def test_unusable_input_raises_clear_errors(grotto):
     cam, photo, scan = grotto.cameras[0], grotto.photos[0], grotto.scan

@@ -1,10 +1,11 @@
 """``photoreg locate IMAGE --scan SCAN``: orient one photo in the scan frame.
 
-Initial viewpoint (one of): ``--init CAM`` (approximate camera: our JSON, or a Strecha ``.camera``
-file), ``--control-points CP.csv`` (≥ 6 rows ``u,v,X,Y,Z``), ``--station`` (the scanner station
-panorama) or ``--search`` (panoramas from candidate positions in and around the scan). Then the
-scan is rendered from the estimate, matched to the photo and the camera re-estimated until it
-stops moving (:func:`photoreg.resection.locate_photo`).
+Initial viewpoint (one of): ``--init CAM`` (approximate camera: our JSON, a Strecha ``.camera``
+file or a KITTI ``calib/*.txt``: camera ``P2`` in the Velodyne frame), ``--control-points CP.csv``
+(≥ 6 rows ``u,v,X,Y,Z``), ``--station`` (the scanner station panorama) or ``--search``
+(panoramas from candidate positions in and around the scan). Then the scan is rendered from the
+estimate, matched to the photo and the camera re-estimated until it stops moving
+(:func:`photoreg.resection.locate_photo`).
 
 Writes into ``--out`` (default ``./locate``): ``camera.json`` (the camera: intrinsics, distortion,
 world→camera pose, plus standard deviations of centre, angles and focal length),
@@ -31,10 +32,12 @@ log = logging.getLogger(__name__)
 
 def add_arguments(p) -> None:
     p.add_argument("image", type=Path, help="the photo (JPEG, PNG, TIFF)")
-    p.add_argument("--scan", type=Path, required=True, help="laser scan (E57, PTX, LAS/LAZ, PLY, PTS)")
+    p.add_argument("--scan", type=Path, required=True, help="laser scan (E57, PTX, LAS/LAZ, PLY, PTS, "
+                   "KITTI Velodyne .bin)")
     p.add_argument("--mesh", type=Path, help="mesh of the scan (PLY/OBJ): visibility for the renders")
     g = p.add_mutually_exclusive_group(required=True)
-    g.add_argument("--init", type=Path, help="approximate camera (JSON camera, or a Strecha .camera file)")
+    g.add_argument("--init", type=Path, help="approximate camera (JSON camera, a Strecha .camera file or "
+                   "a KITTI calib .txt)")
     g.add_argument("--control-points", type=Path, help="CSV of ≥ 6 manual control points u,v,X,Y,Z")
     g.add_argument("--station", action="store_true", help="start from the scanner station panorama")
     g.add_argument("--search", action="store_true", help="search candidate viewpoints around the scan")
@@ -50,7 +53,7 @@ def add_arguments(p) -> None:
     p.add_argument("--out", type=Path, default=Path("locate"), help="output folder (default: ./locate)")
 
 
-def _read_camera(path: Path):
+def _read_camera(path: Path, image_size=None):
     from ..camera import Camera
 
     if not path.is_file():
@@ -59,6 +62,10 @@ def _read_camera(path: Path):
         from ..formats.strecha import read_strecha_camera
 
         return read_strecha_camera(path)
+    if path.suffix == ".txt":  # a KITTI calibration (P2, R0_rect, Tr_velo_to_cam): the camera in the LiDAR frame
+        from ..formats.kitti import read_calib
+
+        return read_calib(path, image_size)
     try:
         data = json.loads(path.read_text())
     except (OSError, ValueError) as e:
@@ -98,8 +105,9 @@ def run(args) -> int:
         from ..mesh import read_mesh
 
         mesh = read_mesh(args.mesh)
-    init = _read_camera(args.init) if args.init else None
-    intrinsics = _read_camera(args.intrinsics) if args.intrinsics else None
+    size = (photo.shape[1], photo.shape[0])
+    init = _read_camera(args.init, size) if args.init else None
+    intrinsics = _read_camera(args.intrinsics, size) if args.intrinsics else None
     cps = read_control_points(args.control_points) if args.control_points else None
     rcfg = ResectionConfig(threshold_px=args.threshold, refine_focal=not args.fix_intrinsics,
                            refine_dist=() if args.fix_intrinsics else ("k1", "k2"), refine_pp=args.refine_pp)
