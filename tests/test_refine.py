@@ -181,7 +181,10 @@ def test_grotto_converges_from_3deg_10cm_with_unlike_intensity(grotto, seed):
     scatter, not one bias: from the true pose, over 2 scenes × 2 photos, the error is 0.05–0.08° with the
     defaults and moves by ±0.03–0.1° (in varying directions) with blur_px 0.5–1.5, mi_highpass_px 2–8,
     bins 16 or MI points kept clear of depth jumps, and stays the same without scan noise; the reported
-    σ of the angles is ≈ 0.04°.
+    σ of the angles is ≈ 0.04°. Not the modality: photos ray-cast from the scanner's own intensity model
+    (q(ρ) lit by a lamp at the station, so photo ≈ scan intensity) end 0.03° (photo 0) and 0.08° (photo 1)
+    from the true pose; with the scene's lamp but q(ρ) albedo and flat light, 0.015° / 0.07°. Conditional
+    MI over 3 × 3 image tiles gives 0.039° here but 0.06–0.09° on other scenes and at 1600 × 1200.
     """
     cam = grotto.cameras[0]
     start = perturb_camera(cam, 3.0, 0.10, np.random.default_rng(seed))
