@@ -107,18 +107,27 @@ class Camera:
     name: str = ""
 
     def __post_init__(self):
-        self.width = int(self.width)
-        self.height = int(self.height)
-        self.fx, self.fy, self.cx, self.cy = (float(v) for v in (self.fx, self.fy, self.cx, self.cy))
+        def conv(name, fn, expected):
+            try:
+                return fn(getattr(self, name))
+            except (TypeError, ValueError):
+                v = getattr(self, name)
+                shape = f" of shape {np.shape(v)}" if np.ndim(v) else ""
+                raise InputError(f"expected {expected}, got {v!r}"[:200] + shape, field=name) from None
+
+        for k in ("width", "height"):
+            setattr(self, k, conv(k, lambda v: int(v) if float(v) == int(v) else int("x"), "a whole number of pixels"))
+        for k in ("fx", "fy", "cx", "cy"):
+            setattr(self, k, conv(k, float, "a number (pixels)"))
         d = np.zeros(5)
-        dd = np.asarray(self.dist, dtype=np.float64).ravel()
+        dd = conv("dist", lambda v: np.asarray(v, dtype=np.float64).ravel(), "up to 5 numbers (k1 k2 p1 p2 k3)")
         if dd.size > 5:
             raise InputError(f"distortion has {dd.size} coefficients; expected at most 5 (k1 k2 p1 p2 k3)",
                              field="dist")
         d[: dd.size] = dd
         self.dist = d
-        self.R = np.asarray(self.R, dtype=np.float64).reshape(3, 3)
-        self.t = np.asarray(self.t, dtype=np.float64).reshape(3)
+        self.R = conv("R", lambda v: np.asarray(v, dtype=np.float64).reshape(3, 3), "a 3×3 rotation matrix")
+        self.t = conv("t", lambda v: np.asarray(v, dtype=np.float64).reshape(3), "3 numbers (translation)")
         if self.width <= 0 or self.height <= 0:
             raise InputError(f"image size must be positive, got {self.width}×{self.height}", field="width/height")
         if not (self.fx > 0 and self.fy > 0) or not np.isfinite([self.fx, self.fy, self.cx, self.cy]).all():
@@ -424,5 +433,9 @@ class Camera:
         except KeyError as e:
             raise InputError(f"camera entry lacks field {e.args[0]!r}; expected width, height, fx, fy, "
                              "cx, cy and optionally dist, R, t", path=source, field=e.args[0]) from None
+        except InputError as e:
+            if e.path is not None or source is None:
+                raise
+            raise InputError(e.message, path=source, field=e.field) from None
         except (TypeError, ValueError) as e:
             raise InputError(f"camera entry is malformed: {e}", path=source) from None

@@ -21,6 +21,7 @@ class InputError(PhotoregError, ValueError):
     def __init__(self, message: str, *, path=None, field: str | None = None):
         self.path = None if path is None else str(path)
         self.field = field
+        self.message = message
         prefix = ""
         if self.path is not None:
             prefix = f"{self.path}: "

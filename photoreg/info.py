@@ -33,6 +33,14 @@ def describe(path) -> dict:
     suf = path.suffix.lower()
     if suf == ".json":
         return _describe_json(path)
+    if suf == ".camera":  # Strecha
+        from .formats.strecha import read_strecha_camera
+
+        return _describe_cameras([read_strecha_camera(path)])
+    if suf == ".txt" and _is_kitti_calib(path):
+        from .formats.kitti import read_calib
+
+        return _describe_cameras([read_calib(path)])
     if suf in MESH_SUFFIXES or (suf == ".ply" and _ply_has_faces(path)):
         from .mesh import read_mesh
 
@@ -60,17 +68,32 @@ def _describe_json(path: Path) -> dict:
         d = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as e:
         raise InputError(f"not valid JSON: {e}", path=path) from None
-    cams = d.get("cameras") if isinstance(d, dict) else d
-    if isinstance(cams, dict):
-        cams = list(cams.values())
-    if isinstance(d, dict) and "fx" in d:
-        cams = [d]
-    if not isinstance(cams, list):
-        raise InputError("JSON has no 'cameras' list and is not a camera", path=path, field="cameras")
-    out = {"type": "cameras", "count": len(cams)}
-    for c in cams[:50]:
-        cam = Camera.from_dict(c, source=path)
+    if isinstance(d, dict) and "cameras" in d:
+        cams = d["cameras"]
+        if isinstance(cams, dict):
+            cams = list(cams.values())
+    elif isinstance(d, dict):  # one camera (ours, or {"camera": {...}} as locate writes its report)
+        cams = [d["camera"] if isinstance(d.get("camera"), dict) else d]
+    else:
+        cams = d
+    if not isinstance(cams, list) or not all(isinstance(c, dict) for c in cams):
+        raise InputError("expected a camera object, a list of them or a 'cameras' list", path=path, field="cameras")
+    return _describe_cameras([Camera.from_dict(c, source=path) for c in cams[:50]], len(cams))
+
+
+def _describe_cameras(cams, count=None) -> dict:
+    out = {"type": "cameras", "count": len(cams) if count is None else count}
+    for cam in cams:
         out[cam.name or f"camera {len(out) - 2}"] = (
             f"{cam.width}×{cam.height} f=({cam.fx:.2f}, {cam.fy:.2f}) c=({cam.cx:.2f}, {cam.cy:.2f}) "
             f"k1={cam.dist[0]:+.4f} centre={np.round(cam.center, 4).tolist()}")
     return out
+
+
+def _is_kitti_calib(path: Path) -> bool:
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8192)
+    except OSError:
+        return False
+    return b"Tr_velo_to_cam" in head or b"Tr_velo_cam" in head

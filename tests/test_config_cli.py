@@ -67,6 +67,31 @@ def test_cli_info_mesh(tmp_path):
     assert "faces: 1" in r.stdout and "vertices: 3" in r.stdout
 
 
+def test_cli_info_camera_files(tmp_path, shared_data):
+    """Camera files of every kind locate --init takes: ours (a missing or malformed field named), Strecha
+    ``.camera``, KITTI ``calib/*.txt``."""
+    import json
+
+    good = {"width": 640, "height": 480, "fx": 500.0, "fy": 500.0, "cx": 320.0, "cy": 240.0, "name": "c0"}
+    for name, d, want in (("nofx", {k: v for k, v in good.items() if k != "fx"}, "[fx] camera entry lacks field"),
+                          ("badR", good | {"R": [[1, 0], [0, 1]]}, "[R] expected a 3×3 rotation matrix"),
+                          ("badw", good | {"width": "wide"}, "[width] expected a whole number of pixels")):
+        p = tmp_path / f"{name}.json"
+        p.write_text(json.dumps(d))
+        r = _cli("info", str(p))
+        assert r.returncode == 2 and want in r.stderr and p.name in r.stderr, r.stderr
+    p = tmp_path / "ok.json"
+    p.write_text(json.dumps({"camera": good}))
+    r = _cli("info", str(p))
+    assert r.returncode == 0 and "type: cameras" in r.stdout and "c0: 640×480" in r.stdout, r.stdout + r.stderr
+    for f, size in ((shared_data / "sfm/strecha/fountain-P11/gt_dense_cameras/0000.jpg.camera", "3072×2048"),
+                    (shared_data / "lidar_camera/kitti/calib/000000.txt", "1224×370")):
+        if not f.is_file():
+            continue
+        r = _cli("info", str(f))
+        assert r.returncode == 0 and "type: cameras" in r.stdout and size in r.stdout, r.stdout + r.stderr
+
+
 def test_shipped_configs_are_valid():
     from pathlib import Path
 
