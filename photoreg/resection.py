@@ -954,23 +954,28 @@ def read_control_points(path) -> tuple[np.ndarray, np.ndarray]:
         text = path.read_text()
     except OSError as e:
         raise InputError(f"cannot read control points: {e.strerror}", path=path) from None
-    rows = [r for r in csv.reader(ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#"))]
+    # (line number in the file, row), blank and # comment lines left out
+    lines = [(i, ln) for i, ln in enumerate(text.splitlines(), start=1)
+             if ln.strip() and not ln.lstrip().startswith("#")]
+    rows = [(i, r) for (i, _), r in zip(lines, csv.reader(ln for _, ln in lines))]
     if not rows:
         raise InputError("no control points (expected CSV columns u,v,X,Y,Z)", path=path)
     cols = [0, 1, 2, 3, 4]
-    head = [c.strip().lower() for c in rows[0]]
+    head = [c.strip().lower() for c in rows[0][1]]
     try:
-        [float(v) for v in rows[0][:5]]
+        [float(v) for v in rows[0][1][:5]]
     except ValueError:
         want = ["u", "v", "x", "y", "z"]
         missing = [w for w in want if w not in head]
         if missing:
-            raise InputError(f"header {rows[0]} lacks column(s) {', '.join(missing)}; expected u,v,X,Y,Z",
+            raise InputError(f"header {rows[0][1]} lacks column(s) {', '.join(missing)}; expected u,v,X,Y,Z",
                              path=path) from None
         cols = [head.index(w) for w in want]
         rows = rows[1:]
+    if not rows:
+        raise InputError("no control points: the file has a header only (expected rows u,v,X,Y,Z)", path=path)
     data = []
-    for i, r in enumerate(rows, start=2 if cols != [0, 1, 2, 3, 4] else 1):
+    for i, r in rows:
         try:
             data.append([float(r[c]) for c in cols])
         except (ValueError, IndexError):

@@ -406,6 +406,13 @@ def test_locate_command_with_control_points(grotto, tmp_path):
     (tmp_path / "bad.csv").write_text("u,v,X\n1,2,3\n")
     with pytest.raises(InputError, match="bad.csv"):
         read_control_points(tmp_path / "bad.csv")
+    (tmp_path / "head.csv").write_text("u,v,X,Y,Z\n")  # a header only: no points, not a failed resection
+    with pytest.raises(InputError, match="header only"):
+        read_control_points(tmp_path / "head.csv")
+    # the line number is the file's (header, a comment and a blank line counted)
+    (tmp_path / "row.csv").write_text("u,v,X,Y,Z\n# a comment\n\n1,2,3,4,5\n1,2,x,4,5\n")
+    with pytest.raises(InputError, match="line 5:"):
+        read_control_points(tmp_path / "row.csv")
 
 
 def test_overlay_draws_residuals_where_the_points_are():
