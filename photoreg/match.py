@@ -62,7 +62,6 @@ import dataclasses
 import logging
 import math
 import os
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -1284,8 +1283,8 @@ def match_candidates(img_a, candidates, *, mask_a=None, config: MatchConfig | No
 def _atomic_imwrite(path, image) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.stem + ".", suffix=".tmp" + (path.suffix or ".png"), dir=path.parent)
-    os.close(fd)
+    # a plain temporary name (mkstemp would create it owner-only, 0600, and the image would keep that mode)
+    tmp = str(path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix or '.png'}"))
     try:
         if not cv2.imwrite(tmp, image):
             raise InputError("could not write image (unsupported extension?)", path=path)

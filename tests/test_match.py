@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 
@@ -223,6 +224,11 @@ def test_draw_matches_and_cli(fountain_small, tmp_path):
     assert rows[0].startswith("xa,ya,xb,yb") and len(rows) - 1 == summary["n_matches"] > 100
     assert sum(int(r_.split(",")[-1]) for r_ in rows[1:]) == summary["n_inliers"]
     assert cv2.imread(str(out / "matches.png")) is not None
+    # outputs get the usual file mode (the umask's), not the owner-only 0600 of a mkstemp temporary
+    umask = os.umask(0)
+    os.umask(umask)
+    for f in ("matches.csv", "matches.json", "matches.png"):
+        assert (out / f).stat().st_mode & 0o777 == 0o666 & ~umask, f
     blank = tmp_path / "blank.png"
     cv2.imwrite(str(blank), np.full((300, 300), 90, np.uint8))
     r = subprocess.run([sys.executable, "-m", "photoreg", "match", str(blank), str(pb), "--out", str(out)],

@@ -484,6 +484,10 @@ def test_cli_render(tmp_path):
     assert main(["-q", "render", str(tmp_path / "s.ply"), "--camera", str(tmp_path / "gt.json"),
                  "--out", str(tmp_path / "o2")]) == 2
     assert main(["-q", "render", str(tmp_path / "s.ply"), "--grid", "--out", str(tmp_path / "o3")]) == 2
+    # a photo that does not exist: an input error before anything is rendered or written
+    assert main(["-q", "render", str(tmp_path / "s.ply"), "--camera", str(tmp_path / "gt.json"), "--name", "plate",
+                 "--photo", str(tmp_path / "nope.png"), "--out", str(tmp_path / "o4")]) == 2
+    assert not (tmp_path / "o4").exists()
 
 
 def test_compiled_zbuffer_matches_brute_force_and_is_thread_safe(grotto):

@@ -12,12 +12,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import os
-import tempfile
 from pathlib import Path
 
 from ..cli import register
 from ..errors import InputError
+from ..formats import read_image
+from ..formats.cameras import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -38,28 +38,6 @@ def add_arguments(p) -> None:
     p.add_argument("--no-ncc", action="store_true", help="skip the NCC refinement (plain pyramid SIFT)")
 
 
-def _read_image(path: Path, what: str):
-    import cv2
-
-    if not path.is_file():
-        raise InputError(f"{what} not found", path=path)
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise InputError(f"cannot decode {what} (not an image OpenCV can read?)", path=path)
-    return img
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 def matches_csv(m) -> str:
     lines = ["xa,ya,xb,yb,score,ratio,inlier"]
     for (xa, ya), (xb, yb), s, r, i in zip(m.pts_a, m.pts_b, m.scores, m.ratios, m.inliers):
@@ -71,10 +49,10 @@ def run(args) -> int:
     from ..match import MatchConfig, draw_matches, match_images
     from ..progress import bar
 
-    img_a = _read_image(args.image_a, "image A")
-    img_b = _read_image(args.image_b, "image B")
-    mask_a = None if args.mask_a is None else _read_image(args.mask_a, "mask A")
-    mask_b = None if args.mask_b is None else _read_image(args.mask_b, "mask B")
+    img_a = read_image(args.image_a, "image A")
+    img_b = read_image(args.image_b, "image B")
+    mask_a = None if args.mask_a is None else read_image(args.mask_a, "mask A")
+    mask_b = None if args.mask_b is None else read_image(args.mask_b, "mask B")
     cfg = MatchConfig.preset(args.preset)
     if args.config is not None:
         from ..config import from_dict, load_toml
@@ -98,10 +76,10 @@ def run(args) -> int:
     m = match_images(img_a, img_b, mask_a=mask_a, mask_b=mask_b, config=cfg, progress=bar("match"))
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    _atomic_text(out / "matches.csv", matches_csv(m))
+    atomic_write(out / "matches.csv", matches_csv(m))
     summary = {"image_a": str(args.image_a), "image_b": str(args.image_b), **m.to_dict(),
                "config": dataclasses.asdict(cfg)}
-    _atomic_text(out / "matches.json", json.dumps(summary, indent=2, default=float) + "\n")
+    atomic_write(out / "matches.json", json.dumps(summary, indent=2, default=float) + "\n")
     draw_matches(img_a, img_b, m, out / "matches.png")
     if len(m) == 0:
         print(f"no matches: {m.reason}")

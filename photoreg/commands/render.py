@@ -144,6 +144,7 @@ def depth_edge_mask(depth: np.ndarray, rel: float = 0.1) -> np.ndarray:
 def run(args) -> int:
     import cv2
 
+    from ..formats import read_image
     from ..mesh import read_mesh
     from ..progress import bar
     from ..render import render_grid, render_panorama, render_pinhole
@@ -151,9 +152,18 @@ def run(args) -> int:
     if not (args.camera or args.panorama or args.grid):
         raise InputError("choose what to render: --camera CAM.json, --panorama or --grid", field="camera")
     normalize = None if args.normalize == "none" else args.normalize
+    # the small inputs first (a bad camera or photo fails before a large scan is read), nothing written
+    # until everything is rendered
+    camera = None
+    if not (args.grid or args.panorama):
+        camera = load_camera(args.camera, args.name)
+        if args.scale != 1.0:
+            if not args.scale > 0:
+                raise InputError(f"--scale must be positive, got {args.scale}", field="scale")
+            camera = camera.scaled(args.scale)
+    photo = None if args.photo is None else read_image(args.photo, "photo", cv2.IMREAD_COLOR)
     scan = _load_scan(args.scan)
     log.info("%s: %d points", args.scan, len(scan))
-    camera = None
     if args.grid:
         r = render_grid(scan, attribute=args.attribute, normalize=normalize)
         stem = args.stem or "grid"
@@ -163,35 +173,29 @@ def run(args) -> int:
                             fill_holes=not args.no_fill)
         stem = args.stem or "panorama"
     else:
-        camera = load_camera(args.camera, args.name)
-        if args.scale != 1.0:
-            if not args.scale > 0:
-                raise InputError(f"--scale must be positive, got {args.scale}", field="scale")
-            camera = camera.scaled(args.scale)
         mesh = read_mesh(args.mesh) if args.mesh else None
         r = render_pinhole(scan, camera, attribute=args.attribute, normalize=normalize, splat=not args.no_splat,
                            splat_scale=args.splat_scale, mesh=mesh, fill_holes=not args.no_fill,
                            progress=bar("render"))
         stem = args.stem or camera.name or "render"
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     img = r.image_u8
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-    _imwrite(out / f"{stem}.png", img)
-    _imwrite(out / f"{stem}_mask.png", (r.mask * 255).astype(np.uint8))
-    _imwrite(out / f"{stem}_depth.tiff", r.depth.astype(np.float32))
-    _atomic(out / f"{stem}_index.npy", lambda tmp: np.save(open(tmp, "wb"), r.index))
-    if args.photo is not None:
-        photo = cv2.imread(str(args.photo), cv2.IMREAD_COLOR)
-        if photo is None:
-            raise InputError("cannot read photo", path=args.photo)
+    vis = None
+    if photo is not None:
         if photo.shape[:2] != r.mask.shape:
             photo = cv2.resize(photo, (r.width, r.height), interpolation=cv2.INTER_AREA)
         vis = photo.copy()
         vis[r.mask] = (0.6 * vis[r.mask] + 0.4 * cv2.cvtColor(r.image_u8 if r.image.ndim == 2 else
                                                                  r.image_u8[..., 0], cv2.COLOR_GRAY2BGR)[r.mask])
         vis[depth_edge_mask(r.depth)] = (0, 0, 255)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    _imwrite(out / f"{stem}.png", img)
+    _imwrite(out / f"{stem}_mask.png", (r.mask * 255).astype(np.uint8))
+    _imwrite(out / f"{stem}_depth.tiff", r.depth.astype(np.float32))
+    _atomic(out / f"{stem}_index.npy", lambda tmp: np.save(open(tmp, "wb"), r.index))
+    if vis is not None:
         _imwrite(out / f"{stem}_overlay.png", vis)
     meta = {"scan": str(args.scan), "kind": r.kind, "width": r.width, "height": r.height,
             "coverage": r.coverage, "camera": None if camera is None else camera.to_dict(),

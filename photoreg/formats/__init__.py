@@ -20,10 +20,24 @@ from pathlib import Path
 from ..errors import InputError
 from ..scan import Scan, ScanImage
 
-__all__ = ["load_scan", "load_scans", "list_scan_images", "detect_scan_format", "merge_scans", "SCAN_FORMATS",
-           "SCAN_SUFFIXES"]
+__all__ = ["load_scan", "load_scans", "list_scan_images", "detect_scan_format", "merge_scans", "read_image",
+           "SCAN_FORMATS", "SCAN_SUFFIXES"]
 
 log = logging.getLogger(__name__)
+
+
+def read_image(path, what: str = "image", flags: int | None = None):
+    """An image file as OpenCV reads it (``flags`` default ``IMREAD_UNCHANGED``); a missing or undecodable
+    file raises :class:`InputError` naming it (checked first: OpenCV would only print a warning)."""
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{what} not found", path=path)
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED if flags is None else flags)
+    if img is None:
+        raise InputError(f"cannot decode {what} (not an image OpenCV can read?)", path=path)
+    return img
 
 #: format key → human description (used in error messages)
 SCAN_FORMATS = {
