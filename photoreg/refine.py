@@ -270,12 +270,14 @@ class DirectResult:
     def summary(self) -> str:
         state = "converged" if self.converged else f"NOT converged ({self.reason})"
         t = self.terms
-        return (f"direct refinement {state}: score {self.score_start:.3f} → {self.score:.3f} "
-                f"(MI {t.get('mi', math.nan):.3f} nats, edge {t.get('edge', math.nan):.3f}), "
-                f"peak {self.peak_z:.1f}σ, sharpness {self.sharpness:.2f}/px, "
-                f"terms agree to {self.agreement_px:.2f} px, "
-                f"moved {self.rotation_change_deg:.3f}° / {self.center_change * 1000:.1f} mm, "
-                f"σC {np.linalg.norm(self.std_center) * 1000:.1f} mm, σangles {np.nanmax(self.std_angles_deg):.4f}°")
+        terms = ", ".join(f"{k} {t[k]:.3f}{' nats' if k == 'mi' else ''}" for k in ("mi", "edge")
+                          if math.isfinite(t.get(k, math.nan)))
+        agree = f", terms agree to {self.agreement_px:.2f} px" if math.isfinite(self.agreement_px) else ""
+        sig = (f"σC {np.linalg.norm(self.std_center) * 1000:.1f} mm, σangles {np.max(self.std_angles_deg):.4f}°"
+               if np.all(np.isfinite(self.std_angles_deg)) else "no uncertainty (not at a maximum)")
+        return (f"direct refinement {state}: score {self.score_start:.3f} → {self.score:.3f} ({terms}), "
+                f"peak {self.peak_z:.1f}σ, sharpness {self.sharpness:.2f}/px{agree}, "
+                f"moved {self.rotation_change_deg:.3f}° / {self.center_change * 1000:.1f} mm, {sig}")
 
     def to_dict(self) -> dict:
         def f(v):
@@ -1300,8 +1302,16 @@ def refine_direct(photo, scan, camera_init: Camera, *, mesh=None, config: Direct
     while assess_lev + 1 < n_lev and pyr.levels[assess_lev].shape[1] > cfg.assess_max_width:
         assess_lev += 1
     res = _assess(pyr, scan, offset, mesh, camera_init, cam, assess_lev, cfg, rng)
+    if res.score_start > res.score + 1e-6 * max(1.0, abs(res.score)):
+        # the start scores higher, with the end's own point set: keep the start
+        log.info("%s: the refinement ended lower than it started (score %.3f < %.3f at the end's points); "
+                 "the start pose is kept", camera_init.name or "photo", res.score, res.score_start)
+        reason = ((reason + "; ") if reason else "") + (
+            f"the refinement ended lower than it started (score {res.score:.3f} < {res.score_start:.3f}): "
+            "the start pose is returned")
+        res = _assess(pyr, scan, offset, mesh, camera_init, camera_init.copy(), assess_lev, cfg, rng)
     res.history = history
-    rot, ctr = _pose_change(cam, camera_init)
+    rot, ctr = _pose_change(res.camera, camera_init)
     res.rotation_change_deg, res.center_change = rot, ctr
     if reason:
         res.converged = False
@@ -1444,6 +1454,8 @@ def _assess(pyr: PhotoPyramid, scan, offset, mesh, cam_start: Camera, cam: Camer
     std_c = np.full(3, np.nan)
     std_f = math.nan
     try:
+        if not (np.all(np.isfinite(evals)) and lam_min > 0):  # not at a maximum: no Gaussian uncertainty
+            raise np.linalg.LinAlgError
         Hi = np.linalg.inv(H)
         B = contrib.T @ contrib
         h_, w_ = pyr.levels[lev].shape

@@ -279,6 +279,23 @@ def test_kitti_never_reports_a_wrong_pose_as_converged(shared_data):
         assert rot < 0.3 and ctr < 0.1, res.summary()
     else:
         assert res.reason
+    assert res.score >= res.score_start - 1e-6 * abs(res.score)  # never worse than the start (same points)
+
+
+def test_kitti_refinement_that_ends_lower_than_its_start_returns_the_start(shared_data):
+    """Frame 1 from its true extrinsics: the descent ends 6.25° / 38 mm away at a lower score (17.64 against
+    19.77 for the start, both with the end's point set); the start is returned, with the reason, not that pose."""
+    from photoreg.formats.kitti import read_calib, read_velodyne
+
+    d = shared_data / "lidar_camera" / "kitti"
+    cam = read_calib(d / "calib" / "000001.txt")
+    res = refine_direct(cv2.imread(str(d / "image_2" / "000001.png")), read_velodyne(d / "velodyne" / "000001.bin"),
+                        cam)
+    if "ended lower" in res.reason:
+        assert max(res.camera.pose_error(cam)) < 1e-5 and res.rotation_change_deg < 1e-5 and not res.converged
+    else:  # a better descent (a future change): then it must not have moved far from the truth
+        assert res.camera.pose_error(cam)[0] < 0.5, res.summary()
+    assert "nan" not in res.summary()
 
 
 def test_locate_cli_takes_a_kitti_scan_and_calibration(shared_data, tmp_path, capsys):

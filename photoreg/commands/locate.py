@@ -92,13 +92,11 @@ def _atomic(path: Path, data) -> None:
 def run(args) -> int:
     import cv2
 
-    from ..formats import load_scan
+    from ..formats import load_scan, read_image
     from ..progress import bar
     from ..resection import LocateConfig, ResectionConfig, locate_photo, overlay_image, read_control_points
 
-    photo = cv2.imread(str(args.image), cv2.IMREAD_COLOR)
-    if photo is None:
-        raise InputError("cannot read the photo (missing, or not an image OpenCV can decode)", path=args.image)
+    photo = read_image(args.image, "photo", cv2.IMREAD_COLOR)
     scan = load_scan(args.scan)
     mesh = None
     if args.mesh is not None:
@@ -109,6 +107,9 @@ def run(args) -> int:
     init = _read_camera(args.init, size) if args.init else None
     intrinsics = _read_camera(args.intrinsics, size) if args.intrinsics else None
     cps = read_control_points(args.control_points) if args.control_points else None
+    if cps is not None and len(cps[0]) < 6:
+        raise InputError(f"{len(cps[0])} control points; at least 6 are needed (the DLT needs 6)",
+                         path=args.control_points)
     rcfg = ResectionConfig(threshold_px=args.threshold, refine_focal=not args.fix_intrinsics,
                            refine_dist=() if args.fix_intrinsics else ("k1", "k2"), refine_pp=args.refine_pp)
     cfg = LocateConfig(resection=rcfg, max_rounds=args.rounds)
@@ -128,7 +129,8 @@ def run(args) -> int:
 
         start = res.camera if res is not None else init
         direct = refine_direct(photo, scan, start, mesh=mesh, progress=bar("direct"))
-        print(f"{args.image.name}: {direct.summary()}")
+        if direct.converged or res is not None:
+            print(f"{args.image.name}: {direct.summary()}")
         if not direct.converged:
             if res is None:
                 raise RegistrationError(f"{args.image}: direct refinement did not converge ({direct.reason}); "
