@@ -51,13 +51,17 @@ def describe(path) -> dict:
                 "uvs": m.uvs is not None, "textures": len(m.textures),
                 "attributes": sorted(m.attributes)}
     try:
-        from .formats import load_scans
+        from .formats import detect_scan_format, list_scan_images, load_scans
     except ImportError as e:  # pragma: no cover - during bootstrap
         raise InputError(f"scan readers unavailable: {e}", path=path) from None
     scans = load_scans(path)
     out = {"type": "scan", "scans": len(scans), "points": int(sum(len(s) for s in scans))}
     for i, s in enumerate(scans):
         out[f"scan {i}"] = s.summary()
+    if detect_scan_format(path) == "e57":  # embedded images2D (an E57 may hold images only)
+        ims = list_scan_images(path)
+        if ims:
+            out["images"] = [f"{im.name}: {im.kind} {im.width}×{im.height}" for im in ims]
     return out
 
 

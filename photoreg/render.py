@@ -292,9 +292,12 @@ class RenderScan:
             scan = self.scan
             if key == "intensity":
                 if scan.intensity is None:
-                    if scan.rgb is None:
-                        raise InputError("scan has no intensity (and no colour) to render; pass an attribute "
-                                         "array", path=scan.source or None, field="intensity")
+                    if scan.rgb is None:  # geometry only: depth, index map and mask are still what was asked
+                        log.warning("scan %s has no intensity and no colour: the image is uniform (depth, index "
+                                    "map and mask are rendered)", scan.name or scan.source or "")
+                        v = np.ones(len(scan.xyz), np.float32), "none"
+                        self._attr_cache[key] = v
+                        return v
                     log.warning("scan %s has no intensity; rendering the luminance of its colours",
                                 scan.name or scan.source or "")
                     rgb = self._take(scan.rgb).astype(np.float32)
@@ -1200,7 +1203,8 @@ def _station_matrix(scan: Scan, station) -> np.ndarray:
     if station is None:
         station = scan.station
     if station is None:
-        raise InputError("scan has no station pose; pass station= (4×4 scanner→world or a 3-D position)",
+        raise InputError("scan has no station pose (a panorama needs one; E57/PTX scans carry it): pass station= "
+                         "(4×4 scanner→world or a 3-D position), or render it from a camera (CLI: --camera)",
                          path=scan.source or None, field="station")
     st = np.asarray(station, dtype=np.float64)
     if st.shape == (3,):
@@ -1287,8 +1291,9 @@ def render_grid(scan, attribute="intensity", normalize="percentile", *, progress
         raise InputError(f"expected a Scan, got {type(scan).__name__}", field="scan")
     s = scan.scan if isinstance(scan, RenderScan) else scan
     if s.grid is None or s.grid_shape is None:
-        raise InputError("scan has no row/column grid (only E57/PTX structured scans have one); use "
-                         "render_panorama", path=s.source or None, field="grid")
+        raise InputError("scan has no row/column grid (structured E57/PTX scans and KITTI sweeps have one); "
+                         "render a panorama instead (render_panorama; CLI: --panorama)", path=s.source or None,
+                         field="grid")
     rows, cols = (int(x) for x in s.grid_shape)
     if rows <= 0 or cols <= 0:
         raise InputError(f"grid shape must be positive, got {rows}×{cols}", path=s.source or None, field="grid")

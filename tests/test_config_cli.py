@@ -92,6 +92,14 @@ def test_cli_info_camera_files(tmp_path, shared_data):
         assert r.returncode == 0 and "type: cameras" in r.stdout and size in r.stdout, r.stdout + r.stderr
 
 
+def test_cli_info_lists_embedded_e57_images(shared_data):
+    f = shared_data / "scans/e57/self/PinholeImageWithDistortionParameters.e57"  # images2D only, no points
+    if not f.is_file():
+        pytest.skip(f"{f} not found")
+    r = _cli("info", str(f))
+    assert r.returncode == 0 and "scans: 0" in r.stdout and r.stdout.count("pinhole") == 3, r.stdout + r.stderr
+
+
 def test_shipped_configs_are_valid():
     from pathlib import Path
 

@@ -462,6 +462,20 @@ def test_spacing_estimates():
     assert ok.mean() > 0.99 and np.allclose(np.median(np.abs(eh[ok]), axis=0), [0.01, 0, 0], atol=1e-6)
 
 
+def test_geometry_only_scan_renders_depth_index_and_mask(caplog):
+    """A scan with neither intensity nor colour (e.g. the E57 bunny): a uniform image and a warning, but the
+    depth, index map and mask as for any scan (it used to be an error)."""
+    scan, _ = _two_planes(n_far=50_000)
+    bare = Scan(scan.xyz)
+    cam = _plate_camera(w=320, h=240, f=350)
+    with caplog.at_level("WARNING", logger="photoreg.render"):
+        r = render_pinhole(bare, cam)
+    ref = render_pinhole(scan, cam)
+    assert "no intensity and no colour" in caplog.text
+    assert r.coverage > 0.9 and np.array_equal(r.index, ref.index) and np.array_equal(r.mask, ref.mask)
+    assert np.nanmax(np.abs(r.depth - ref.depth)) == 0.0
+
+
 def test_cli_render(tmp_path):
     from photoreg.cli import main
 

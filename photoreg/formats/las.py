@@ -43,6 +43,9 @@ def read_las(path) -> list[Scan]:
     if not path.is_file():
         raise InputError("file not found", path=path)
     compressed = False
+    quiet = logging.getLogger("laspy")  # it logs a failed read itself (twice) before raising: we raise one message
+    level = quiet.level
+    quiet.setLevel(logging.CRITICAL)
     try:
         with laspy.open(str(path)) as reader:
             header = reader.header
@@ -65,6 +68,8 @@ def read_las(path) -> list[Scan]:
         elif compressed or path.suffix.lower() == ".laz":
             msg += " (truncated or corrupt LAZ?)"
         raise InputError(f"cannot read LAS/LAZ: {msg}", path=path) from None
+    finally:
+        quiet.setLevel(level)
 
     n = len(las.points)
     declared = int(las.header.point_count)
