@@ -34,6 +34,7 @@ from pathlib import Path
 
 from ..cli import register
 from ..errors import InputError
+from ..formats import read_image
 
 log = logging.getLogger("photoreg.wall")
 
@@ -109,9 +110,7 @@ def load_mosaic(path: Path):
 
     path = Path(path)
     img_p = path / "mosaic.png" if path.is_dir() else path
-    img = cv2.imread(str(img_p), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise InputError("cannot read the mosaic image", path=img_p)
+    img = read_image(img_p, "mosaic image")
     if img.ndim == 2:
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
     if img.dtype != np.uint8:
@@ -267,10 +266,7 @@ def run(args) -> int:
     mosaic = load_mosaic(args.mosaic) if args.mosaic else None
     images = []
     for p in photos if mosaic is None else []:
-        im = cv2.imread(str(p), cv2.IMREAD_COLOR)
-        if im is None:
-            raise InputError("cannot read photo", path=p)
-        images.append(im)
+        images.append(read_image(p, "photo", cv2.IMREAD_COLOR))
     scan = load_scan(proj.scan_path()).finite()
     mesh = read_mesh(mesh_p)
     t0 = time.perf_counter()
