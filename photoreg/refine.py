@@ -70,7 +70,9 @@ MI only (coarse edge maps are cluttered); the ``pose_levels`` / ``edge_levels`` 
 refine the full pose with both terms. Each round may move the points by at most ``max_step_px``
 (px of its level); the whole refinement at most ``max_rotation_deg`` and ``max_translation``
 (default: a quarter of the median depth of the visible points) from the start, else it stops
-("ran away").
+("ran away"). When the end scores lower than the start (both with the end's point set at the verdict's
+level), the start is returned and assessed instead, with the reason (KITTI frame 1 from its true
+extrinsics: the descent ended 6.25° away at a score of 17.6 against 19.8).
 
 **Speed.** The per-point work of each evaluation (projection with its Jacobian, bilinear samples, border
 fade; the MI histogram and its gradient) and the rotation search's grid (one pass per rotation) are
