@@ -115,8 +115,13 @@ class Camera:
                 shape = f" of shape {np.shape(v)}" if np.ndim(v) else ""
                 raise InputError(f"expected {expected}, got {v!r}"[:200] + shape, field=name) from None
 
+        def whole(v):
+            if float(v) != int(v):
+                raise ValueError(v)
+            return int(v)
+
         for k in ("width", "height"):
-            setattr(self, k, conv(k, lambda v: int(v) if float(v) == int(v) else int("x"), "a whole number of pixels"))
+            setattr(self, k, conv(k, whole, "a whole number of pixels"))
         for k in ("fx", "fy", "cx", "cy"):
             setattr(self, k, conv(k, float, "a number (pixels)"))
         d = np.zeros(5)

@@ -87,12 +87,20 @@ def test_matches_opencv_projection(cam, seed):
     rng = np.random.default_rng(seed)
     X = _points_in_view(cam, rng, 100)
     ours = cam.project(X)
-    cv, _ = cv2.projectPoints(X, cv2.Rodrigues(cam.R)[0], cam.t, cam.K, cam.dist)
+    # (our rvec: cv2.Rodrigues(R) returns 0 for rotations below 1e-5 rad, 1.2e-4 px off at R = I + 1e-6 skew)
+    cv, _ = cv2.projectPoints(X, rvec_from_rotation(cam.R), cam.t, cam.K, cam.dist)
     assert np.abs(ours - cv[:, 0]).max() < 1e-4 + 1e-7 * max(cam.width, cam.height)
-    # OpenCV's undistortPoints agrees with our inverse
+    # our inverse recovers the points' normalized coordinates, and agrees with OpenCV's undistortPoints
+    # wherever that converged (a fixed-point iteration: at fx = 20 px, k2 = -0.098 on a 64 px image it ends
+    # 1.9e-6 off after 100 iterations, or at another root 0.3 away, where ours is exact to 1e-14)
+    Xc = X @ cam.R.T + cam.t
+    truth = Xc[:, :2] / Xc[:, 2:3]
+    mine = cam.pixels_to_normalized(ours)
+    assert np.abs(mine - truth).max() < 1e-9 * (1 + np.abs(truth).max())
     und = cv2.undistortPoints(ours.reshape(-1, 1, 2), cam.K, cam.dist, None, None, None,
                                   (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12))[:, 0]
-    assert np.abs(und - cam.pixels_to_normalized(ours)).max() < 1e-6
+    conv = np.abs(cam.project((np.c_[und, np.ones(len(und))] - cam.t) @ cam.R) - ours).max(axis=1) < 1e-7
+    assert np.abs(und - mine)[conv].max(initial=0.0) < 1e-8
 
 
 @settings(max_examples=50, deadline=None)
