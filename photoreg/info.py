@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -31,16 +30,14 @@ def describe(path) -> dict:
     if path.is_dir():
         raise InputError("is a folder; expected a scan, mesh or camera file", path=path)
     suf = path.suffix.lower()
-    if suf == ".json":
-        return _describe_json(path)
-    if suf == ".camera":  # Strecha
-        from .formats.strecha import read_strecha_camera
+    from .formats.cameras import is_kitti_calib, read_camera_entries
 
-        return _describe_cameras([read_strecha_camera(path)])
-    if suf == ".txt" and _is_kitti_calib(path):
-        from .formats.kitti import read_calib
+    if suf in (".json", ".camera") or (suf == ".txt" and is_kitti_calib(path)):
+        from .camera import Camera
 
-        return _describe_cameras([read_calib(path)])
+        entries = read_camera_entries(path)
+        return _describe_cameras([e if isinstance(e, Camera) else Camera.from_dict(e, source=path)
+                                  for _, e in entries[:50]], len(entries))
     if suf in MESH_SUFFIXES or (suf == ".ply" and _ply_has_faces(path)):
         from .mesh import read_mesh
 
@@ -65,26 +62,6 @@ def describe(path) -> dict:
     return out
 
 
-def _describe_json(path: Path) -> dict:
-    from .camera import Camera
-
-    try:
-        d = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise InputError(f"not valid JSON: {e}", path=path) from None
-    if isinstance(d, dict) and "cameras" in d:
-        cams = d["cameras"]
-        if isinstance(cams, dict):
-            cams = list(cams.values())
-    elif isinstance(d, dict):  # one camera (ours, or {"camera": {...}} as locate writes its report)
-        cams = [d["camera"] if isinstance(d.get("camera"), dict) else d]
-    else:
-        cams = d
-    if not isinstance(cams, list) or not all(isinstance(c, dict) for c in cams):
-        raise InputError("expected a camera object, a list of them or a 'cameras' list", path=path, field="cameras")
-    return _describe_cameras([Camera.from_dict(c, source=path) for c in cams[:50]], len(cams))
-
-
 def _describe_cameras(cams, count=None) -> dict:
     out = {"type": "cameras", "count": len(cams) if count is None else count}
     for cam in cams:
@@ -92,12 +69,3 @@ def _describe_cameras(cams, count=None) -> dict:
             f"{cam.width}×{cam.height} f=({cam.fx:.2f}, {cam.fy:.2f}) c=({cam.cx:.2f}, {cam.cy:.2f}) "
             f"k1={cam.dist[0]:+.4f} centre={np.round(cam.center, 4).tolist()}")
     return out
-
-
-def _is_kitti_calib(path: Path) -> bool:
-    try:
-        with open(path, "rb") as f:
-            head = f.read(8192)
-    except OSError:
-        return False
-    return b"Tr_velo_to_cam" in head or b"Tr_velo_cam" in head

@@ -526,3 +526,29 @@ def test_dispatch_every_format(tmp_path):
     with pytest.raises(InputError, match="not found"):
         read_cameras(tmp_path / "missing")
     assert detect_camera_format(Path(write_cameras(tmp_path / "m", cams, "metashape")[0])) == "metashape"
+
+
+def test_read_camera_file_picks_one_camera_by_name_or_image(tmp_path):
+    """One reader for every single-camera input (render --camera, locate --init/--intrinsics, info)."""
+    import json
+
+    from photoreg.errors import InputError
+    from photoreg.formats.cameras import read_camera_file
+
+    a = Camera(640, 480, 500.0, 500.0, 320.0, 240.0, name="IMG_0001")
+    b = Camera(640, 480, 600.0, 600.0, 320.0, 240.0, name="IMG_0002")
+    gt = tmp_path / "ground_truth.json"
+    gt.write_text(json.dumps({"cameras": [dict(a.to_dict(), image="photos/IMG_0001.jpg"),
+                                          dict(b.to_dict(), image="photos/IMG_0002.jpg")]}))
+    assert read_camera_file(gt, "IMG_0002").fx == 600.0
+    assert read_camera_file(gt, "IMG_0001.jpg").fx == 500.0  # the entry's image name
+    assert read_camera_file(gt, image=tmp_path / "x" / "IMG_0002.jpg").fx == 600.0  # locate: by the photo
+    with pytest.raises(InputError, match="holds 2 cameras.*IMG_0001"):
+        read_camera_file(gt)
+    with pytest.raises(InputError, match="no camera named 'nope'"):
+        read_camera_file(gt, "nope")
+    rep = tmp_path / "camera.json"  # locate's report form
+    rep.write_text(json.dumps({"camera": b.to_dict(), "rmse_px": 0.3}))
+    assert read_camera_file(rep).fx == 600.0
+    with pytest.raises(InputError, match="camera file not found"):
+        read_camera_file(tmp_path / "missing.json")

@@ -305,17 +305,17 @@ def test_locate_cli_takes_a_kitti_scan_and_calibration(shared_data, tmp_path, ca
     import json
 
     from photoreg.cli import main
-    from photoreg.commands.locate import _read_camera
+    from photoreg.formats.cameras import read_camera_file
     from photoreg.formats.kitti import read_calib
 
     d = shared_data / "lidar_camera" / "kitti"
     cam = read_calib(d / "calib" / "000000.txt")
-    got = _read_camera(d / "calib" / "000000.txt", (1242, 375))
+    got = read_camera_file(d / "calib" / "000000.txt", image_size=(1242, 375))
     assert max(got.pose_error(cam)) < 1e-5 and (got.width, got.height, got.fx) == (1242, 375, cam.fx)
     bad = tmp_path / "calib.txt"
     bad.write_text("P0: 1 0 0 0 0 1 0 0 0 0 1 0\n")
     with pytest.raises(InputError, match="P2"):
-        _read_camera(bad, (1242, 375))
+        read_camera_file(bad, image_size=(1242, 375))
     out = tmp_path / "out"
     rc = main(["locate", str(d / "image_2" / "000000.png"), "--scan", str(d / "velodyne" / "000000.bin"),
                "--init", str(d / "calib" / "000000.txt"), "--refine", "direct", "--out", str(out)])

@@ -53,36 +53,6 @@ def add_arguments(p) -> None:
     p.add_argument("--out", type=Path, default=Path("locate"), help="output folder (default: ./locate)")
 
 
-def _read_camera(path: Path, image_size=None):
-    from ..camera import Camera
-
-    if not path.is_file():
-        raise InputError("camera file not found", path=path)
-    if path.suffix == ".camera":
-        from ..formats.strecha import read_strecha_camera
-
-        return read_strecha_camera(path)
-    if path.suffix == ".txt":  # a KITTI calibration (P2, R0_rect, Tr_velo_to_cam): the camera in the LiDAR frame
-        from ..formats.kitti import read_calib
-
-        return read_calib(path, image_size)
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise InputError(f"cannot read camera JSON: {e}", path=path) from None
-    if isinstance(data, dict) and "camera" in data and isinstance(data["camera"], dict):
-        data = data["camera"]
-    if isinstance(data, dict) and "cameras" in data:
-        data = data["cameras"]
-    if isinstance(data, list):
-        if not data:
-            raise InputError("no camera in the file", path=path)
-        data = data[0]
-    if not isinstance(data, dict):
-        raise InputError("expected a camera object (width, height, fx, fy, cx, cy, dist, R, t)", path=path)
-    return Camera.from_dict(data, source=path)
-
-
 def _atomic(path: Path, data) -> None:
     from ..formats.cameras import atomic_write
 
@@ -93,6 +63,7 @@ def run(args) -> int:
     import cv2
 
     from ..formats import load_scan, read_image
+    from ..formats.cameras import read_camera_file
     from ..progress import bar
     from ..resection import LocateConfig, ResectionConfig, locate_photo, overlay_image, read_control_points
 
@@ -104,8 +75,8 @@ def run(args) -> int:
 
         mesh = read_mesh(args.mesh)
     size = (photo.shape[1], photo.shape[0])
-    init = _read_camera(args.init, size) if args.init else None
-    intrinsics = _read_camera(args.intrinsics, size) if args.intrinsics else None
+    init = read_camera_file(args.init, image=args.image, image_size=size) if args.init else None
+    intrinsics = read_camera_file(args.intrinsics, image=args.image, image_size=size) if args.intrinsics else None
     cps = read_control_points(args.control_points) if args.control_points else None
     if cps is not None and len(cps[0]) < 6:
         raise InputError(f"{len(cps[0])} control points; at least 6 are needed (the DLT needs 6)",

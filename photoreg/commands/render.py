@@ -49,46 +49,10 @@ def add_arguments(p) -> None:
 
 
 def load_camera(path: Path, name: str | None = None):
-    """A :class:`Camera` from a Camera.to_dict JSON, a list of them, or a ground_truth.json."""
-    from ..camera import Camera
+    """A :class:`Camera` from a camera file (:func:`photoreg.formats.cameras.read_camera_file`)."""
+    from ..formats.cameras import read_camera_file
 
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("camera file not found", path=path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as e:
-        raise InputError(f"cannot parse camera JSON: {e}", path=path) from None
-    if isinstance(data, dict) and "cameras" in data:
-        entries = data["cameras"]
-    elif isinstance(data, list):
-        entries = data
-    elif isinstance(data, dict):
-        entries = [data]
-    else:
-        raise InputError("expected a camera object, a list of cameras or a ground_truth.json", path=path)
-    if not isinstance(entries, list) or not entries or not all(isinstance(e, dict) for e in entries):
-        raise InputError("no camera entries found", path=path, field="cameras")
-
-    def names(e):
-        out = {str(e.get("name", ""))}
-        if e.get("image"):
-            out |= {str(e["image"]), Path(str(e["image"])).name, Path(str(e["image"])).stem}
-        return out - {""}
-
-    if name is not None:
-        hits = [e for e in entries if name in names(e)]
-        if not hits:
-            known = sorted({n for e in entries for n in names(e) if "/" not in n})
-            raise InputError(f"no camera named {name!r}; known: {', '.join(known[:20])}", path=path, field="name")
-        entry = hits[0]
-    elif len(entries) == 1:
-        entry = entries[0]
-    else:
-        known = [e.get("name", "?") for e in entries]
-        raise InputError(f"the file holds {len(entries)} cameras; choose one with --name ({', '.join(known[:20])})",
-                         path=path, field="name")
-    return Camera.from_dict(entry, source=path)
+    return read_camera_file(path, name)
 
 
 def _load_scan(path: Path):

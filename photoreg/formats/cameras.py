@@ -38,7 +38,8 @@ import numpy as np
 from ..camera import Camera
 from ..errors import InputError
 
-__all__ = ["FORMATS", "write_cameras", "read_cameras", "detect_camera_format"]
+__all__ = ["FORMATS", "write_cameras", "read_cameras", "detect_camera_format", "read_camera_file",
+           "read_camera_entries", "is_kitti_calib"]
 
 log = logging.getLogger(__name__)
 
@@ -330,3 +331,90 @@ def read_cameras(path, fmt: str | None = None, **opts) -> list[Camera]:
     from .nerfstudio import read_transforms_json
 
     return read_transforms_json(path / "transforms.json" if path.is_dir() else path, **opts)
+
+
+# ------------------------------------------------------------------------------------------- one camera
+def is_kitti_calib(path) -> bool:
+    """Whether ``path`` looks like a KITTI calibration (it names ``Tr_velo_to_cam``)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8192)
+    except OSError:
+        return False
+    return b"Tr_velo_to_cam" in head or b"Tr_velo_cam" in head
+
+
+def read_camera_entries(path, image_size=None) -> list[tuple[set[str], dict | Camera]]:
+    """The cameras of a single-camera file, each with the names it answers to.
+
+    ``path``: our camera JSON (``Camera.to_dict``; a ``{"camera": …}`` report such as ``locate``'s
+    ``camera.json``; a ``{"cameras": [...]}`` list such as a synthetic ``ground_truth.json``, whose
+    entries also answer to their ``image`` name and stem; or a bare list), a Strecha ``.camera`` file,
+    or a KITTI ``calib/*.txt`` (camera ``P2`` in the Velodyne frame, ``image_size`` (w, h) or the size
+    of the matching ``image_2`` photo). JSON entries stay dicts until one is chosen.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("camera file not found", path=path)
+    if path.suffix.lower() == ".camera":
+        from .strecha import read_strecha_camera
+
+        cam = read_strecha_camera(path)
+        return [({cam.name} - {""}, cam)]
+    if path.suffix.lower() == ".txt":  # camera files in .txt are KITTI calibrations (its error names what lacks)
+        from .kitti import read_calib
+
+        cam = read_calib(path, image_size)
+        return [({cam.name} - {""}, cam)]
+    import json
+
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise InputError(f"cannot parse camera JSON: {e}", path=path) from None
+    if isinstance(data, dict) and "cameras" in data:
+        entries = data["cameras"]
+        if isinstance(entries, dict):
+            entries = list(entries.values())
+    elif isinstance(data, dict):
+        entries = [data["camera"] if isinstance(data.get("camera"), dict) else data]
+    else:
+        entries = data
+    if not isinstance(entries, list) or not entries or not all(isinstance(e, dict) for e in entries):
+        raise InputError("expected a camera object, a list of them or a 'cameras' list", path=path, field="cameras")
+
+    def names(e):
+        out = {str(e.get("name", ""))}
+        if e.get("image"):
+            out |= {str(e["image"]), Path(str(e["image"])).name, Path(str(e["image"])).stem}
+        return out - {""}
+
+    return [(names(e), e) for e in entries]
+
+
+def read_camera_file(path, name: str | None = None, *, image=None, image_size=None) -> Camera:
+    """One :class:`Camera` from a camera file (the formats of :func:`read_camera_entries`).
+
+    A file with several cameras needs ``name``, or ``image`` (a photo path whose name or stem one of
+    them answers to); otherwise the error lists the names it holds.
+    """
+    path = Path(path)
+    entries = read_camera_entries(path, image_size)
+    if name is None and image is not None and len(entries) > 1:
+        for cand in (Path(image).name, Path(image).stem):
+            if any(cand in n for n, _ in entries):
+                name = cand
+                break
+    if name is not None:
+        hits = [e for n, e in entries if name in n]
+        if not hits:
+            known = sorted({x for n, _ in entries for x in n if "/" not in x})
+            raise InputError(f"no camera named {name!r}; known: {', '.join(known[:20])}", path=path, field="name")
+        entry = hits[0]
+    elif len(entries) == 1:
+        entry = entries[0][1]
+    else:
+        known = sorted({x for n, _ in entries for x in n if "/" not in x})
+        raise InputError(f"the file holds {len(entries)} cameras; choose one by name ({', '.join(known[:20])})",
+                         path=path, field="name")
+    return entry if isinstance(entry, Camera) else Camera.from_dict(entry, source=path)
