@@ -56,11 +56,7 @@ def load_camera(path: Path, name: str | None = None):
 
 
 def _load_scan(path: Path):
-    if path.suffix.lower() == ".bin":
-        from ..formats.kitti import read_velodyne
-
-        return read_velodyne(path)
-    from ..formats import load_scan
+    from ..formats import load_scan  # every scan format, KITTI .bin included
 
     return load_scan(path)
 
