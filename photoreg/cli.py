@@ -46,9 +46,28 @@ def _run_info(args) -> int:
             _print(json.dumps(d, indent=2, default=str))
         else:
             _print(f"{f}:")
-            for k, v in d.items():
-                _print(f"  {k}: {v}")
+            _print_fields(d, "  ")
     return 0
+
+
+def _fmt_value(v) -> str:
+    if isinstance(v, float):  # georeferenced coordinates keep their millimetres
+        return f"{v:.3f}" if abs(v) >= 1e4 else f"{v:.6g}"
+    if isinstance(v, (list, tuple)) and v and all(isinstance(x, (int, float)) for x in v):
+        return "[" + ", ".join(_fmt_value(x) for x in v) + "]"
+    if isinstance(v, (list, tuple)):
+        return ", ".join(str(x) for x in v) if v else "none"
+    return "none" if v is None else str(v)
+
+
+def _print_fields(d: dict, indent: str) -> None:
+    """One ``key: value`` line per field; a nested summary (one scan of a file) indented below its key."""
+    for k, v in d.items():
+        if isinstance(v, dict):
+            _print(f"{indent}{k}:")
+            _print_fields(v, indent + "  ")
+        else:
+            _print(f"{indent}{k}: {_fmt_value(v)}")
 
 
 COMMANDS["info"] = ("summarise a scan, mesh or camera file", _add_info, _run_info)

@@ -1217,6 +1217,25 @@ def _station_matrix(scan: Scan, station) -> np.ndarray:
     return st
 
 
+def _panorama_width(rs: RenderScan, rng: np.ndarray, P_z: np.ndarray) -> int:
+    """Width of a panorama at the scan's angular resolution (the median over the points of the width
+    that gives each its own pixel, from spacing, range and elevation; a grid's column count only spans
+    the scanned window), even, 256–8192 px; √(2N) without spacing.
+    At most √(200 N), so that the points fill ≥ 1 % of the pixels (a scan seen from far away would
+    otherwise get a huge, nearly empty image)."""
+    k = max(1, rs.n // 200_000)
+    sp, rg, zs = rs.spacing[::k], rng[::k], P_z[::k]
+    ok = np.isfinite(sp) & (sp > 0) & np.isfinite(rg) & (rg > 1e-6)
+    if ok.sum() >= 8:
+        # a point per pixel: an equirectangular pixel spans (2π / W)² cos(elevation) sr
+        cos_el = np.sqrt(np.clip(1.0 - (zs[ok] / rg[ok]) ** 2, 1e-4, 1.0))
+        width = float(np.median(2 * math.pi * np.sqrt(cos_el) * rg[ok] / sp[ok]))
+    else:
+        width = math.sqrt(2.0 * rs.n)
+    width = int(np.clip(min(width, math.sqrt(200.0 * rs.n)), 256, 8192))
+    return width + width % 2
+
+
 def render_panorama(scan, *, station=None, width: int | None = None, height: int | None = None,
                     attribute="intensity", normalize="percentile", splat: bool = True, splat_scale: float = 1.0,
                     depth_tolerance: float = 0.01, fill_holes=True, occlusion: bool = True,
@@ -1226,26 +1245,23 @@ def render_panorama(scan, *, station=None, width: int | None = None, height: int
     Scanner frame: x forward at the image centre, z up. Column ``u`` maps azimuth
     ``π − 2π (u + ½) / W`` (azimuth increases to the left, as seen from inside), row ``v`` maps
     elevation ``π/2 − π (v + ½) / H`` (zenith at the top). ``depth`` is the range from the
-    station. Default size: the grid's column count (or √(2N)) × half of it.
+    station. Default size: the scan's own angular resolution over 360° (a pixel per scan step, from
+    the points' spacing over their range; 256–8192 px wide) × half of it.
     """
     t0 = time.perf_counter()
     rs = prepare_scan(scan)
     st = _station_matrix(rs.scan, station)
     vals, kind = rs.values(attribute)
-    if width is None:
-        if rs.scan.grid_shape is not None:
-            width = int(rs.scan.grid_shape[1])
-        else:
-            width = int(np.clip(math.sqrt(2.0 * rs.n), 256, 8192))
-        width += width % 2
-    width = int(width)
-    height = int(height if height is not None else max(1, width // 2))
-    if width <= 0 or height <= 0:
-        raise InputError(f"panorama size must be positive, got {width}×{height}", field="width/height")
     Rs = st[:3, :3]
     ts = st[:3, 3] - rs.offset
     P = _rotate(rs.local, Rs.T, -Rs.T @ ts)  # scanner frame (N, 3)
     rng = np.sqrt(np.einsum("ij,ij->i", P, P))
+    if width is None:
+        width = _panorama_width(rs, rng, P[:, 2])
+    width = int(width)
+    height = int(height if height is not None else max(1, width // 2))
+    if width <= 0 or height <= 0:
+        raise InputError(f"panorama size must be positive, got {width}×{height}", field="width/height")
     ok = rng > np.float32(1e-6)
     sel = np.flatnonzero(ok)
     x, y, zz, rr = P[sel, 0], P[sel, 1], P[sel, 2], rng[sel]
@@ -1276,6 +1292,10 @@ def render_panorama(scan, *, station=None, width: int | None = None, height: int
     stats["filled_pixels"] = _fill_holes(jbuf, depth, rad, width, height, steps)
     image, dep, index, vmask, rad2 = _finish(rs, vals, kind, jbuf, depth, rad, width, height, normalize)
     stats.update(coverage=float(vmask.mean()), time_s=time.perf_counter() - t0)
+    if stats["coverage"] < 0.01:
+        log.warning("panorama %d×%d from station %s: the scan covers only %.2g %% of the view (is the station "
+                    "right? a scan seen from far away fills a few pixels)", width, height,
+                    np.round(st[:3, 3], 3).tolist(), 100 * stats["coverage"])
     if progress is not None:
         progress(1, 1, "panorama")
     return Render(image, dep, index, vmask, None, rad2, "panorama", st, stats, rs.scan.xyz)

@@ -92,6 +92,22 @@ def test_cli_info_camera_files(tmp_path, shared_data):
         assert r.returncode == 0 and "type: cameras" in r.stdout and size in r.stdout, r.stdout + r.stderr
 
 
+def test_cli_info_prints_each_scan_field_on_its_own_line(shared_data):
+    """Not a raw dict; georeferenced bounds keep their millimetres (PDAL's PTX: x ≈ 6.4e5 m)."""
+    f = shared_data / "scans/ptx/1.2-with-color.ptx"
+    if not f.is_file():
+        pytest.skip(f"{f} not found")
+    r = _cli("info", str(f))
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert "  scan 0:" in lines and "    grid: [71, 15]" in lines and "{" not in r.stdout, r.stdout
+    lo = next(ln for ln in lines if ln.startswith("    bounds_min: "))
+    x = float(lo.split("[")[1].split(",")[0])
+    from photoreg.formats import load_scan
+
+    assert abs(x - load_scan(f).bounds()[0][0]) < 5e-4, (lo, r.stdout)
+
+
 def test_cli_info_lists_embedded_e57_images(shared_data):
     f = shared_data / "scans/e57/self/PinholeImageWithDistortionParameters.e57"  # images2D only, no points
     if not f.is_file():

@@ -146,6 +146,30 @@ def test_surface_points_on_mesh(grotto):
     assert np.mean(err <= 0.01) >= 0.99
 
 
+def test_default_panorama_has_the_scans_angular_resolution(grotto, caplog):
+    """A pixel per scan step over 360°: the grotto's grid spans 360° (0.4°: 900 columns). A 90° window of
+    it (as a PTX holds) gets the same width, not its own column count; a scan seen from far away a small
+    image and a warning."""
+    import dataclasses
+
+    scan = grotto.scan
+    cols = scan.grid_shape[1]
+    full = render_panorama(scan, fill_holes=False, occlusion=False)
+    assert 0.85 * cols <= full.shape[1] <= 1.15 * cols and full.shape[0] == full.shape[1] // 2
+    st = grotto.station
+    d = (scan.xyz - st[:3, 3]) @ st[:3, :3]
+    win = np.abs(np.degrees(np.arctan2(d[:, 1], d[:, 0]))) < 45
+    part = dataclasses.replace(scan.subset(win), grid=None, grid_shape=None)
+    r = render_panorama(part, fill_holes=False, occlusion=False)
+    assert 0.8 * cols <= r.shape[1] <= 1.2 * cols, (r.shape, full.shape)  # measured 0.86 × (hashed spacing)
+    far = np.eye(4)
+    far[:3, 3] = st[:3, 3] + np.array([5e4, 0, 0])
+    with caplog.at_level(logging.WARNING, logger="photoreg.render"):
+        small = render_panorama(scan, station=far, fill_holes=False, occlusion=False)
+    assert small.shape[1] <= 8192 and small.stats["coverage"] < 0.01
+    assert any("covers only" in m for m in caplog.messages)
+
+
 def test_panorama_from_station(grotto):
     scan = grotto.scan
     r = render_panorama(scan, width=1024)
