@@ -116,6 +116,19 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _check_out_folder(args) -> None:
+    """Every ``--out`` is a folder: one that exists as a file (or lies under a file) is refused before
+    any work is done."""
+    out = getattr(args, "out", None)
+    if not isinstance(out, Path):
+        return
+    for p in (out, *out.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise InputError("exists and is not a folder; --out names the output folder", path=p, field="--out")
+            break
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -127,6 +140,7 @@ def main(argv=None) -> int:
     _help, _add, run = COMMANDS[args.command]
     t0 = time.perf_counter()
     try:
+        _check_out_folder(args)
         rc = run(args)
     except PhotoregError as e:
         if args.debug:
@@ -136,7 +150,7 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except (FileNotFoundError, PermissionError, IsADirectoryError) as e:
+    except (FileNotFoundError, PermissionError, IsADirectoryError, FileExistsError, NotADirectoryError) as e:
         if args.debug:
             raise
         print(f"photoreg {args.command}: error: {InputError(str(e))}", file=sys.stderr)

@@ -9,6 +9,7 @@ import numpy as np
 from .errors import InputError
 
 MESH_SUFFIXES = {".obj"}
+_COLMAP_NAMES = {"cameras.txt", "images.txt", "points3d.txt", "cameras.bin", "images.bin", "points3d.bin"}
 SCAN_SUFFIXES = {".e57", ".ptx", ".las", ".laz", ".pts", ".xyz"}
 
 
@@ -27,11 +28,14 @@ def describe(path) -> dict:
     path = Path(path)
     if not path.exists():
         raise InputError("file not found", path=path)
-    if path.is_dir():
-        raise InputError("is a folder; expected a scan, mesh or camera file", path=path)
     suf = path.suffix.lower()
     from .formats.cameras import is_kitti_calib, read_camera_entries
 
+    if path.is_dir() or suf in (".out", ".xml", ".mvs", ".bin") and _is_camera_file(path) or \
+            path.name.lower() in _COLMAP_NAMES or _head(path).startswith(b"# Bundle file"):
+        return _describe_camera_model(path)
+    if suf == ".glb":
+        return _describe_glb(path)
     if suf in (".json", ".camera") or (suf == ".txt" and is_kitti_calib(path)):
         from .camera import Camera
 
@@ -69,3 +73,77 @@ def _describe_cameras(cams, count=None) -> dict:
             f"{cam.width}×{cam.height} f=({cam.fx:.2f}, {cam.fy:.2f}) c=({cam.cx:.2f}, {cam.cy:.2f}) "
             f"k1={cam.dist[0]:+.4f} centre={np.round(cam.center, 4).tolist()}")
     return out
+
+
+def _head(path: Path, n: int = 64) -> bytes:
+    try:
+        with open(path, "rb") as f:
+            return f.read(n)
+    except OSError as e:
+        raise InputError(f"cannot read file: {e.strerror or e}", path=path) from None
+
+
+def _is_camera_file(path: Path) -> bool:
+    """``.out`` / ``.xml`` / ``.mvs`` camera files; a ``.bin`` only under COLMAP's names (else KITTI points)."""
+    suf = path.suffix.lower()
+    if suf == ".bin":
+        return path.name.lower() in _COLMAP_NAMES
+    if suf == ".xml":
+        return b"<document" in _head(path, 4096) or b"<chunk" in _head(path, 4096)
+    return True
+
+
+def _describe_camera_model(path: Path) -> dict:
+    """Cameras of a folder (COLMAP model, register's ``cameras/``, PMVS ``txt/``, ...) or of a Bundler /
+    Metashape / OpenMVS / COLMAP file."""
+    from .formats.cameras import detect_camera_format, read_cameras, read_posed_cameras
+
+    if path.suffix.lower() == ".mvs" or (path.is_dir() and (path / "opencv").is_dir()):
+        return _typed("openmvs" if path.suffix.lower() == ".mvs" else "register cameras/ (opencv)",
+                      _describe_cameras(read_posed_cameras(path)))
+    fmt = detect_camera_format(path)
+    if fmt == "bundler":
+        from .formats.bundler import read_bundle_out
+
+        bundle = path if path.is_file() else next(p for p in (path / "bundle.out", path / "bundle" / "bundle.out")
+                                                  if p.is_file())
+        try:
+            cams = read_cameras(bundle, fmt)
+        except InputError:  # the images that give the sizes are not beside it: the file's own contents
+            b = read_bundle_out(bundle)
+            reg = np.flatnonzero(b.registered)
+            return {"type": "cameras", "format": "bundler", "count": len(b.f), "registered": len(reg),
+                    "points": len(b.points), "focal_px": [float(b.f[reg].min()), float(b.f[reg].max())] if len(reg)
+                    else None, "note": "image sizes unknown (Bundler does not store them; no images beside it)"}
+        return _typed(fmt, _describe_cameras(cams))
+    return _typed(fmt, _describe_cameras(read_cameras(path, fmt)))
+
+
+def _typed(fmt: str, d: dict) -> dict:
+    return {"type": d["type"], "format": fmt, **d}
+
+
+def _describe_glb(path: Path) -> dict:
+    """A binary glTF's header and scene contents (meshes, primitives, triangles, textures)."""
+    import json
+    import struct
+
+    data = path.read_bytes()
+    if len(data) < 20 or data[:4] != b"glTF":
+        raise InputError("not a binary glTF (no 'glTF' magic)", path=path)
+    version, length = struct.unpack_from("<II", data, 4)
+    clen, ctype = struct.unpack_from("<II", data, 12)
+    if ctype != 0x4E4F534A or 20 + clen > len(data):
+        raise InputError("the first chunk is not the JSON chunk", path=path)
+    try:
+        doc = json.loads(data[20:20 + clen])
+    except ValueError as e:
+        raise InputError(f"the JSON chunk does not parse: {e}", path=path) from None
+    acc = doc.get("accessors", [])
+    prims = [pr for m in doc.get("meshes", []) for pr in m.get("primitives", [])]
+    tris = sum(acc[pr["indices"]]["count"] // 3 for pr in prims if "indices" in pr and pr["indices"] < len(acc))
+    verts = {pr["attributes"]["POSITION"] for pr in prims if "POSITION" in pr.get("attributes", {})}
+    return {"type": "mesh", "format": f"glTF {version} binary", "bytes": length, "meshes": len(doc.get("meshes", [])),
+            "primitives": len(prims), "triangles": tris,
+            "vertices": sum(acc[a]["count"] for a in verts if a < len(acc)),
+            "materials": len(doc.get("materials", [])), "textures": len(doc.get("images", []))}

@@ -522,14 +522,13 @@ def load_images(data: PmvsFolder) -> list[np.ndarray]:
     """The visualize/ images of a PMVS folder as OpenCV loads them (BGR)."""
     import cv2
 
+    from .formats import read_image
+
     out = []
     for cam, p in zip(data.cameras, data.image_paths):
         if p is None:
             raise InputError(f"no visualize/ image for camera {cam.name!r}", path=data.root / "visualize")
-        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
-        if img is None:
-            raise InputError("cannot read the image", path=p)
-        out.append(img)
+        out.append(read_image(p, "PMVS image", cv2.IMREAD_COLOR))
     return out
 
 

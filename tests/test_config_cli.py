@@ -128,3 +128,55 @@ def test_shipped_configs_are_valid():
         d = load_toml(f)
         cfg = from_dict(RegisterConfig, {**d.get("register", {}), "sfm": d.get("sfm", {})}, source=f)
         SfMConfig(**cfg.sfm)
+
+
+def test_truncated_images_are_refused_and_real_ones_are_not(tmp_path, shared_data):
+    """OpenCV decodes a cut-off JPEG into a grey lower part with only a libjpeg warning; read_image refuses it,
+    naming the file. None of the real JPEG / PNG files of the shared data (Strecha, Sceaux, PMVS, KITTI, ...)
+    is flagged."""
+    import cv2
+    import numpy as np
+
+    from photoreg.errors import InputError
+    from photoreg.formats import image_problem, read_image
+
+    img = (np.random.default_rng(0).integers(0, 255, (120, 160, 3))).astype(np.uint8)
+    for suf in (".jpg", ".png"):
+        ok, buf = cv2.imencode(suf, img)
+        data = buf.tobytes()
+        good = tmp_path / f"good{suf}"
+        good.write_bytes(data + (b"trailer" if suf == ".jpg" else b""))
+        assert read_image(good).shape == img.shape
+        cut = tmp_path / f"cut{suf}"
+        cut.write_bytes(data[: len(data) * 2 // 3])
+        with pytest.raises(InputError, match=f"truncated.*|{cut.name}") as e:
+            read_image(cut, "photo")
+        assert cut.name in str(e.value) and "truncated" in str(e.value)
+    real = [p for ext in ("*.jpg", "*.JPG", "*.png") for p in shared_data.rglob(ext)] if shared_data.is_dir() else []
+    flagged = [p for p in real if image_problem(p.read_bytes())]
+    assert not flagged, flagged[:5]
+
+
+def test_cli_info_reads_camera_folders_and_glb(tmp_path):
+    import numpy as np
+
+    from photoreg.camera import Camera
+    from photoreg.formats.cameras import write_cameras
+    from photoreg.mesh import Mesh
+    from photoreg.texture import export_glb
+
+    cams = [Camera(640, 480, 500.0, 500.0, 320.0, 240.0, t=np.array([0.0, 0, i]), name=f"IMG_{i}.jpg")
+            for i in range(2)]
+    write_cameras(tmp_path / "colmap", cams, "colmap")
+    bundle = write_cameras(tmp_path / "bundler", cams, "bundler", strict=False)[0]
+    for p, want in ((tmp_path / "colmap", "format: colmap"), (tmp_path / "colmap" / "images.txt", "count: 2"),
+                    (bundle, "format: bundler")):
+        r = _cli("info", str(p))
+        assert r.returncode == 0 and "type: cameras" in r.stdout and want in r.stdout, r.stdout + r.stderr
+    m = Mesh(np.eye(3), [[0, 1, 2]])
+    m.uvs = np.array([[0.0, 0], [1, 0], [0, 1]])
+    m.face_uvs = np.array([[0, 1, 2]])
+    m.textures = [np.full((8, 8, 3), 200, np.uint8)]
+    export_glb(m, tmp_path / "m.glb")
+    r = _cli("info", str(tmp_path / "m.glb"))
+    assert r.returncode == 0 and "type: mesh" in r.stdout and "triangles: 1" in r.stdout, r.stdout + r.stderr

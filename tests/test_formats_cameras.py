@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from photoreg.camera import Camera
+from photoreg.camera import Camera, rotation_from_rvec
 from photoreg.errors import InputError
 from photoreg.formats import bundler, colmap, metashape, nerfstudio, opencv_json, pmvs
 from photoreg.formats.cameras import FORMATS, detect_camera_format, read_cameras, write_cameras
@@ -552,3 +552,31 @@ def test_read_camera_file_picks_one_camera_by_name_or_image(tmp_path):
     assert read_camera_file(rep).fx == 600.0
     with pytest.raises(InputError, match="camera file not found"):
         read_camera_file(tmp_path / "missing.json")
+    # the OpenCV JSON register writes, and a transforms.json, are camera files too
+    write_cameras(tmp_path / "ocv", [b], "opencv", image_names=["IMG_0002.jpg"])
+    assert read_camera_file(tmp_path / "ocv" / "IMG_0002.jpg.json").fx == 600.0
+    tj = write_cameras(tmp_path / "ns", [a, b], "nerfstudio", image_names=["IMG_0001.jpg", "IMG_0002.jpg"])[0]
+    assert read_camera_file(tj, "IMG_0002.jpg").fx == 600.0
+
+
+def test_read_posed_cameras_takes_every_format_and_refuses_a_missing_pose(tmp_path):
+    """Texturing's reader: a camera without R or t is an error (it silently became the identity pose)."""
+    from photoreg.formats.cameras import read_posed_cameras
+
+    rng = np.random.default_rng(4)
+    cams = [Camera(640, 480, 500.0 + 10 * i, 500.0 + 10 * i, 319.5, 239.5, dist=[0.05, -0.01, 0, 0, 0],
+                   R=rotation_from_rvec(rng.normal(0, 0.3, 3)), t=rng.normal(0, 1, 3), name=f"IMG_{i:04d}.jpg")
+            for i in range(3)]
+    for fmt in ("colmap", "colmap-bin", "metashape", "opencv", "nerfstudio"):
+        write_cameras(tmp_path / "cameras" / fmt, cams, fmt)
+    for where in (tmp_path / "cameras", tmp_path / "cameras" / "colmap", tmp_path / "cameras" / "metashape",
+                  tmp_path / "cameras" / "nerfstudio" / "transforms.json"):
+        back = {c.name: c for c in read_posed_cameras(where)}
+        assert set(back) == {c.name for c in cams}, where
+        assert all(np.abs(back[c.name].P - c.P).max() < 1e-6 for c in cams), where
+    ours = tmp_path / "cams.json"
+    d = [c.to_dict() for c in cams]
+    del d[1]["R"]
+    ours.write_text(json.dumps(d))
+    with pytest.raises(InputError, match=r"\[R\].*camera 1 .*no pose"):
+        read_posed_cameras(ours)

@@ -98,6 +98,54 @@ def test_camera_files_are_read_back(registered):
             assert b is not None, (fmt, n, sorted(back))
             assert np.abs(b.R - c.R).max() < 1e-9 and np.abs(b.center - c.center).max() < 1e-9, fmt
             assert abs(b.fx - c.fx) < 1e-6 and np.abs(b.dist - c.dist).max() < 1e-9, fmt
+    # nerfstudio's file_path is relative to transforms.json: it must reach the photos
+    doc = json.loads((root / "cameras" / "nerfstudio" / "transforms.json").read_text())
+    assert all((root / "cameras" / "nerfstudio" / fr["file_path"]).is_file() for fr in doc["frames"])
+    # texturing takes register's cameras/ folder as it is (its OpenCV export)
+    from photoreg.formats.cameras import read_posed_cameras
+
+    posed = {c.name: c for c in read_posed_cameras(root / "cameras")}
+    assert set(posed) == set(cams) and all(np.abs(posed[n].P - c.P).max() < 1e-6 for n, c in cams.items())
+
+
+def test_pmvs_and_bundler_exports_carry_resampled_photos(registered):
+    """The photos have distortion and an off-centre principal point, which PMVS and Bundler cannot hold:
+    their folders get the photos resampled into cameras they can. A scan point must show the same image
+    content in the photo (through its own camera) and in the resampled image (through the exported one):
+    correlation over ~1500 points ≥ 0.999, and clearly above the same with a 1 px shift (measured on the
+    demo: 0.9998 against 0.997)."""
+    import cv2
+
+    from photoreg.formats import load_scan
+    from photoreg.formats.cameras import read_cameras
+
+    root, rep, _ = registered
+    cams = {n: Camera.from_dict(d) for n, d in rep["cameras"].items()}
+    X = load_scan(next((root / "scan").iterdir())).xyz[::40]
+
+    def sample(img, uv):
+        m = uv.astype(np.float32).reshape(-1, 1, 2)
+        return cv2.remap(img, m[..., 0], m[..., 1], cv2.INTER_LINEAR).ravel()
+
+    for fmt in ("pmvs", "bundler"):
+        back = read_cameras(root / "cameras" / fmt)
+        assert len(back) == len(cams), rep["steps"]["export"]
+        for i, b in enumerate(back[:2]):
+            name = Path(b.name).name
+            own = cams[name]
+            assert not b.has_distortion
+            img = root / "cameras" / fmt / (f"visualize/{i:08d}.jpg" if fmt == "pmvs" else b.name)
+            a_img = cv2.imread(str(root / "photos" / name), cv2.IMREAD_GRAYSCALE).astype(np.float32)
+            b_img = cv2.imread(str(img), cv2.IMREAD_GRAYSCALE).astype(np.float32)
+            uv0, d0 = own.project(X, return_depth=True)
+            uv1 = b.project(X)
+            ok = (d0 > 0) & np.all((uv0 > 5) & (uv0 < [own.width - 6, own.height - 6]), axis=1) & \
+                np.all((uv1 > 5) & (uv1 < [b.width - 6, b.height - 6]), axis=1)
+            assert ok.sum() > 500
+            va, vb = sample(a_img, uv0[ok]), sample(b_img, uv1[ok])
+            shifted = sample(b_img, uv1[ok] + [1.0, 0.0])
+            r, r_shift = np.corrcoef(va, vb)[0, 1], np.corrcoef(va, shifted)[0, 1]
+            assert r >= 0.999 and (1 - r) < 0.5 * (1 - r_shift), (fmt, name, r, r_shift)
 
 
 def test_killed_run_resumes_from_last_finished_step(grotto_project, tmp_path):

@@ -40,7 +40,8 @@ def add_arguments(p) -> None:
     p.add_argument("--attribute", default="intensity", choices=("intensity", "rgb"))
     p.add_argument("--normalize", default="percentile", choices=("percentile", "rank", "clahe", "minmax", "none"))
     p.add_argument("--scale", type=float, default=1.0, help="render at this fraction of the camera's size")
-    p.add_argument("--width", type=int, help="panorama width (default: the scan's angular resolution over 360°, 256–8192)")
+    p.add_argument("--width", type=int,
+                   help="panorama width (default: the scan's angular resolution over 360°, 256–8192)")
     p.add_argument("--height", type=int, help="panorama height (default width/2)")
     p.add_argument("--no-splat", action="store_true", help="one pixel per point")
     p.add_argument("--splat-scale", type=float, default=1.0, help="footprint size factor")

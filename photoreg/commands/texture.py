@@ -3,20 +3,25 @@
 Two forms::
 
     photoreg texture --mesh M.ply --cameras CAMS --images DIR --out DIR
-    photoreg texture PROJECT            # PROJECT/{mesh.ply|mesh.obj}, PROJECT/cameras.json (or
-                                        # scene.mvs), PROJECT/images/ → PROJECT/texture/
+    photoreg texture PROJECT            # a register project (mesh/, cameras/, photos/) or a folder with
+                                        # mesh.ply | mesh.obj | scene_mesh.ply, cameras.json | scene.mvs
+                                        # and images/ → PROJECT/texture/
 
-``CAMS`` is a JSON list of camera dicts (:meth:`photoreg.camera.Camera.to_dict`; also accepted:
-``{"cameras": [...]}``) or an OpenMVS scene (``.mvs``). Images are found by the camera's name in
+``CAMS`` is any camera file or folder photoreg reads (:func:`photoreg.formats.cameras.read_posed_cameras`):
+our JSON list of camera dicts (:meth:`photoreg.camera.Camera.to_dict`, or ``{"cameras": [...]}``), an
+OpenMVS scene (``.mvs``), a COLMAP model folder, Metashape XML, Bundler ``bundle.out``, OpenCV JSON,
+nerfstudio ``transforms.json``, or ``register``'s ``cameras/`` folder. Images are found by the camera's name in
 DIR (or by its stem with any image suffix); cameras whose image is missing are dropped with a
 warning. ``--holdout NAME`` textures without that view and scores the result in it.
 """
 
 from __future__ import annotations
 
+import glob
 import json
 import logging
 import os
+import re
 import shutil
 import time
 from pathlib import Path
@@ -31,7 +36,8 @@ _IMG_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".JPG", ".JPEG", ".PN
 def add_arguments(p):
     p.add_argument("project", nargs="?", type=Path, help="project folder (instead of --mesh/--cameras/--images)")
     p.add_argument("--mesh", type=Path, help="mesh to texture (.ply / .obj)")
-    p.add_argument("--cameras", type=Path, help="cameras: JSON list of Camera dicts, or an OpenMVS .mvs scene")
+    p.add_argument("--cameras", type=Path, help="camera file or folder: our JSON, OpenMVS .mvs, COLMAP, Metashape "
+                   "XML, Bundler, OpenCV JSON, transforms.json, or register's cameras/ folder")
     p.add_argument("--images", type=Path, help="folder of the photos")
     p.add_argument("--out", type=Path, help="output folder (default PROJECT/texture)")
     p.add_argument("--selection", choices=["mrf", "cost", "region"], default="mrf")
@@ -54,24 +60,11 @@ def _find(project: Path, names) -> Path | None:
 
 
 def load_cameras(path: Path, image_dir: Path | None = None):
-    from ..camera import Camera
+    """Posed cameras from any camera file or folder photoreg reads (see
+    :func:`photoreg.formats.cameras.read_posed_cameras`)."""
+    from ..formats.cameras import read_posed_cameras
 
-    if not path.is_file():
-        raise InputError("camera file not found", path=path)
-    if path.suffix.lower() == ".mvs":
-        from ..formats.openmvs import mvs_cameras, read_mvs
-
-        return mvs_cameras(read_mvs(path))
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(f"not valid JSON: {e}", path=path) from None
-    if isinstance(data, dict):
-        data = data.get("cameras", data.get("views"))
-    if not isinstance(data, list) or not data:
-        raise InputError("expected a non-empty JSON list of cameras (Camera.to_dict) or {'cameras': [...]}",
-                         path=path)
-    return [Camera.from_dict(d, source=path) for d in data]
+    return read_posed_cameras(path, image_dir=image_dir)
 
 
 def _image_path(image_dir: Path, name: str) -> Path | None:
@@ -87,8 +80,8 @@ def _image_path(image_dir: Path, name: str) -> Path | None:
 
 
 def run(args) -> int:
-    import cv2
 
+    from ..formats import read_image
     from ..mesh import read_mesh
     from ..progress import bar
     from ..texture import TextureConfig, export_glb, export_obj, heldout_metrics, read_uv_edits, texture_mesh
@@ -97,18 +90,26 @@ def run(args) -> int:
         proj = args.project
         if not proj.is_dir():
             raise InputError("project folder not found", path=proj)
-        mesh_p = args.mesh or _find(proj, ["mesh.ply", "mesh.obj", "mesh/mesh.ply", "scan_mesh.ply"])
-        cams_p = args.cameras or _find(proj, ["cameras.json", "cameras/cameras.json", "scene.mvs"])
+        mesh_p = args.mesh or _find(proj, ["mesh.ply", "mesh.obj", "mesh/mesh.ply", "mesh/mesh.obj", "scan_mesh.ply",
+                                           "scene_mesh.ply"])
+        if mesh_p is None and (proj / "mesh").is_dir():
+            mesh_p = next(iter(sorted(q for q in (proj / "mesh").iterdir() if q.suffix.lower() in (".ply", ".obj"))),
+                          None)
+        cams_p = args.cameras or _find(proj, ["cameras.json", "cameras/cameras.json", "scene.mvs", "cameras"])
         img_d = args.images or _find(proj, ["images", "photos"])
         out = args.out or proj / "texture"
-        missing = [n for n, v in (("mesh (mesh.ply / mesh.obj)", mesh_p), ("cameras (cameras.json / scene.mvs)",
-                                                                         cams_p), ("images/", img_d)) if v is None]
+        missing = [n for n, v in (("mesh (mesh.ply / mesh.obj / mesh/)", mesh_p),
+                                  ("cameras (cameras.json / scene.mvs / register's cameras/)", cams_p),
+                                  ("images/ or photos/", img_d)) if v is None]
         if missing:
             raise InputError(f"project lacks {', '.join(missing)}; or give --mesh/--cameras/--images", path=proj)
     else:
         if not (args.mesh and args.cameras and args.images and args.out):
             raise InputError("give a PROJECT folder, or all of --mesh, --cameras, --images and --out")
         mesh_p, cams_p, img_d, out = args.mesh, args.cameras, args.images, args.out
+    edits = read_uv_edits(args.uv_edits) if args.uv_edits else []
+    cfg = TextureConfig(selection=args.selection, texel_scale=args.texel_scale, max_page=args.max_page,
+                        level=not args.no_level, blend=not args.no_blend, adjust=args.adjust, uv_edits=edits)
     if not img_d.is_dir():
         raise InputError("image folder not found", path=img_d)
     mesh = read_mesh(mesh_p)
@@ -119,9 +120,7 @@ def run(args) -> int:
         if p is None:
             log.warning("no image for camera %r in %s: view dropped", c.name, img_d)
             continue
-        im = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-        if im is None:
-            raise InputError("cannot read image", path=p)
+        im = read_image(p, "photo")
         used.append(c)
         images.append(im)
     holdout = None
@@ -132,9 +131,6 @@ def run(args) -> int:
         holdout = (used.pop(hits[0]), images.pop(hits[0]))
     if not used:
         raise InputError("no camera has an image", path=img_d)
-    edits = read_uv_edits(args.uv_edits) if args.uv_edits else []
-    cfg = TextureConfig(selection=args.selection, texel_scale=args.texel_scale, max_page=args.max_page,
-                        level=not args.no_level, blend=not args.no_blend, adjust=args.adjust, uv_edits=edits)
     t0 = time.perf_counter()
     res = texture_mesh(mesh, used, images, cfg, progress=bar("texture"))
     report = res.report
@@ -154,8 +150,14 @@ def run(args) -> int:
             m = heldout_metrics(res.mesh, holdout[0], holdout[1])
             report["heldout"] = {"view": holdout[0].name, **m}
         (tmp / "report.json").write_text(json.dumps(report, indent=1, default=float))
+        new = {f.name for f in tmp.iterdir()}
         for f in sorted(tmp.iterdir(), key=lambda p: p.name == "report.json"):
             os.replace(f, out / f.name)
+        # pages of an earlier run under this name that this one did not write (fewer or other pages)
+        for old in out.glob(f"{glob.escape(args.name)}*.png"):
+            if old.name not in new and re.fullmatch(re.escape(args.name) + r"(_\d+)?\.png", old.name):
+                old.unlink()
+                log.info("removed %s (a page of an earlier run)", old)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     pk = report["packing"]

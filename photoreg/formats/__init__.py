@@ -21,23 +21,71 @@ from ..errors import InputError
 from ..scan import Scan, ScanImage
 
 __all__ = ["load_scan", "load_scans", "list_scan_images", "detect_scan_format", "merge_scans", "read_image",
+           "image_problem",
            "SCAN_FORMATS", "SCAN_SUFFIXES"]
 
 log = logging.getLogger(__name__)
 
 
+def _jpeg_truncated(data: bytes) -> bool:
+    """Whether a JPEG stream ends before its end-of-image marker (a cut-off download or copy).
+
+    The header segments are walked by their lengths up to the first start-of-scan (an EXIF thumbnail
+    inside APP1 has markers of its own); after it, ``FF D9`` can only be the end of the image, since
+    the entropy-coded data stuffs every ``FF`` byte. Data after the marker (trailers) is allowed.
+    """
+    i, n = 2, len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            return False  # not a marker where one should be: leave the verdict to the decoder
+        m = data[i + 1]
+        if m == 0xFF:  # fill byte
+            i += 1
+            continue
+        if m == 0xD8 or 0xD0 <= m <= 0xD7 or m == 0x01:
+            i += 2
+            continue
+        seg = int.from_bytes(data[i + 2:i + 4], "big")
+        if m == 0xDA:  # start of scan: the end-of-image marker must follow somewhere
+            return data.find(b"\xff\xd9", i + 2 + seg) < 0
+        if m == 0xD9:
+            return False
+        i += 2 + seg
+    return True
+
+
+def image_problem(data: bytes) -> str | None:
+    """What is wrong with an image file's bytes that decoders only warn about (None: nothing seen)."""
+    if data[:2] == b"\xff\xd8":
+        return "the JPEG is truncated (its end-of-image marker is missing; was the copy cut off?)" \
+            if _jpeg_truncated(data) else None
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and b"IEND" not in data[-64:]:
+        return "the PNG is truncated (no IEND chunk at its end; was the copy cut off?)"
+    return None
+
+
 def read_image(path, what: str = "image", flags: int | None = None):
-    """An image file as OpenCV reads it (``flags`` default ``IMREAD_UNCHANGED``); a missing or undecodable
-    file raises :class:`InputError` naming it (checked first: OpenCV would only print a warning)."""
+    """An image file as OpenCV reads it (``flags`` default ``IMREAD_UNCHANGED``); a missing, truncated or
+    undecodable file raises :class:`InputError` naming it (checked first: OpenCV would only print a
+    warning, and decodes a truncated JPEG into a grey lower part)."""
     import cv2
+    import numpy as np
 
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{what} not found", path=path)
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED if flags is None else flags)
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise InputError(f"cannot read {what}: {e.strerror or e}", path=path) from None
+    why = image_problem(data)
+    if why is not None:
+        raise InputError(f"{what}: {why}", path=path)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED if flags is None else flags)
     if img is None:
         raise InputError(f"cannot decode {what} (not an image OpenCV can read?)", path=path)
     return img
+
 
 #: format key → human description (used in error messages)
 SCAN_FORMATS = {

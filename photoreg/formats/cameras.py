@@ -39,7 +39,7 @@ from ..camera import Camera
 from ..errors import InputError
 
 __all__ = ["FORMATS", "write_cameras", "read_cameras", "detect_camera_format", "read_camera_file",
-           "read_camera_entries", "is_kitti_calib"]
+           "read_camera_entries", "is_kitti_calib", "read_posed_cameras"]
 
 log = logging.getLogger(__name__)
 
@@ -372,6 +372,15 @@ def read_camera_entries(path, image_size=None) -> list[tuple[set[str], dict | Ca
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as e:
         raise InputError(f"cannot parse camera JSON: {e}", path=path) from None
+    if isinstance(data, dict) and "camera_matrix" in data:  # an OpenCV camera JSON (our opencv/ export)
+        from .opencv_json import read_opencv_camera
+
+        cam = read_opencv_camera(path)
+        return [({cam.name, Path(cam.name).stem} - {""}, cam)]
+    if isinstance(data, dict) and isinstance(data.get("frames"), list):  # nerfstudio transforms.json
+        from .nerfstudio import read_transforms_json
+
+        return [({c.name, Path(c.name).name, Path(c.name).stem} - {""}, c) for c in read_transforms_json(path)]
     if isinstance(data, dict) and "cameras" in data:
         entries = data["cameras"]
         if isinstance(entries, dict):
@@ -418,3 +427,69 @@ def read_camera_file(path, name: str | None = None, *, image=None, image_size=No
         raise InputError(f"the file holds {len(entries)} cameras; choose one by name ({', '.join(known[:20])})",
                          path=path, field="name")
     return entry if isinstance(entry, Camera) else Camera.from_dict(entry, source=path)
+
+
+# ------------------------------------------------------------------------------------------- posed cameras
+_POSE_KEYS = (("R",), ("t",))  # what Camera.from_dict reads
+
+
+def _our_json_entries(path: Path):
+    """The entries of our own camera JSON (``Camera.to_dict`` dicts: a list, ``{"cameras": …}`` or
+    ``{"camera": …}``), or None when the file is another JSON format."""
+    import json
+
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise InputError(f"cannot parse camera JSON: {e}", path=path) from None
+    if isinstance(data, dict) and ("camera_matrix" in data or "frames" in data):
+        return None
+    return data
+
+
+def read_posed_cameras(path, *, image_dir=None) -> list[Camera]:
+    """Every posed camera of a file or folder, for steps that need poses (texturing).
+
+    Accepted: our camera JSON (a list of :meth:`Camera.to_dict` entries, ``{"cameras": [...]}``); an
+    OpenMVS ``.mvs`` scene; any format of :func:`read_cameras` (COLMAP text/binary folders, Metashape
+    XML, Bundler — image sizes from ``image_dir`` —, PMVS ``txt/``, OpenCV JSON files or folders,
+    nerfstudio ``transforms.json``); and ``register``'s ``cameras/`` folder (its ``opencv/`` export,
+    else ``colmap/``). An entry of our JSON without a pose (``R``/``t``) is an error, not the identity.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError("camera file or folder not found", path=path)
+    if path.is_dir():
+        for sub in ("opencv", "colmap", "colmap-bin", "metashape"):  # register's cameras/ folder
+            if (path / sub).is_dir() and not (path / "cameras.txt").exists():
+                return read_posed_cameras(path / sub, image_dir=image_dir)
+    if path.is_file() and path.suffix.lower() == ".mvs":
+        from .openmvs import mvs_cameras, read_mvs
+
+        return mvs_cameras(read_mvs(path))
+    if path.is_file() and path.suffix.lower() == ".json":
+        data = _our_json_entries(path)
+        if data is not None:
+            entries = data.get("cameras", data.get("views")) if isinstance(data, dict) else data
+            if isinstance(data, dict) and entries is None and isinstance(data.get("camera"), dict):
+                entries = [data["camera"]]
+            if isinstance(entries, dict):
+                entries = list(entries.values())
+            if not isinstance(entries, list) or not entries or not all(isinstance(e, dict) for e in entries):
+                raise InputError("expected a non-empty list of cameras (Camera.to_dict entries) or "
+                                 "{'cameras': [...]}", path=path, field="cameras")
+            out = []
+            for i, e in enumerate(entries):
+                for keys in _POSE_KEYS:
+                    if not any(k in e for k in keys):
+                        raise InputError(f"camera {i} ({e.get('name', '?')!r}) has no pose: field {keys[0]!r} is "
+                                         "missing (texturing needs posed cameras)", path=path, field=keys[0])
+                out.append(Camera.from_dict(e, source=path))
+            return out
+    opts = {}
+    if detect_camera_format(path) == "bundler" and image_dir is not None:
+        opts["image_dir"] = image_dir
+    cams = read_cameras(path, **opts)
+    if not cams:
+        raise InputError("no posed cameras in this file", path=path)
+    return cams

@@ -185,6 +185,8 @@ def read_transforms_json(path, *, image_dir: str | None = "images", undo_applied
         name = file_path.removeprefix("./")
         if image_dir:
             name = name.removeprefix(image_dir.rstrip("/") + "/")
+        if name.startswith("../") or name.startswith("/"):  # images kept elsewhere (register: ../../photos/)
+            name = Path(name).name
         with located(path, where):
             out.append(Camera(w, h, fx, fy, cx - PIXEL_OFFSET, cy - PIXEL_OFFSET,
                               [k["k1"], k["k2"], k["p1"], k["p2"], k["k3"]], R, -R @ c2w[:3, 3], name))

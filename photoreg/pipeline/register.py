@@ -31,6 +31,7 @@ import dataclasses
 import json
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -225,11 +226,23 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
     for p in photos:
         import cv2
 
-        ok = cv2.haveImageReader(str(p)) and cv2.imread(str(p), cv2.IMREAD_REDUCED_GRAYSCALE_8) is not None
-        if ok:
+        from ..formats import image_problem
+
+        try:
+            data = p.read_bytes()
+        except OSError as e:
+            skipped[p.name] = f"unreadable image file: {e.strerror or e}"
+            continue
+        why = image_problem(data)
+        if why is None and cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8) is None:
+            why = "unreadable image file"
+        elif why is not None:
+            why = f"unreadable image file: {why}"
+        if why is None:
             readable.append(p)
         else:
-            skipped[p.name] = "unreadable image file"
+            skipped[p.name] = why
+            say(f"skipping {p.name}: {why}")
     if not readable:
         raise InputError("none of the photos can be read", path=project.root / "photos")
 
@@ -433,12 +446,19 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         names = sorted(final_cams)
         cams = [final_cams[n].copy(name=n) for n in names]
         written = {}
+        # where the exports point at the photos: relative to their final folder, cameras/<fmt>/
+        photos_rel = os.path.relpath(project.root / "photos", project.cameras_dir / "nerfstudio")
         for fmt in cfg.formats:
+            opts = {"image_dir": photos_rel} if fmt == "nerfstudio" else {}
             try:
-                paths = write_cameras(tmp / "cameras" / fmt, cams, fmt, image_names=names)
+                if fmt in ("pmvs", "bundler"):
+                    paths = _export_resampled(tmp / "cameras" / fmt, fmt, cams, names, project.root / "photos", say)
+                else:
+                    paths = write_cameras(tmp / "cameras" / fmt, cams, fmt, image_names=names, **opts)
                 written[fmt] = [str(Path(p).relative_to(tmp)) for p in paths]
-            except PhotoregError as e:  # a format that cannot hold these cameras (e.g. Bundler: fx ≠ fy)
+            except PhotoregError as e:  # a format that cannot hold these cameras
                 written[fmt] = f"not written: {e}"
+                say(f"cameras/{fmt}: {written[fmt]}")
         return {"formats": written}
 
     export_summary, _ = run_step(project, "07_export", step_export, fingerprint_=fingerprint(
@@ -542,6 +562,58 @@ def _per_image(final_cams, control, control_json, adjust_summary, direct_records
     return out
 
 
+def _export_resampled(folder: Path, fmt: str, cams: list, names: list, photos: Path, say) -> list[Path]:
+    """PMVS and Bundler files with the photos resampled into cameras those formats can hold.
+
+    PMVS has no lens distortion: ``visualize/NNNNNNNN.jpg`` are the photos undistorted into the same K
+    (``txt/`` holds their P matrices), a folder PMVS2 runs on. Bundler's camera has one focal length, a
+    centred principal point and radial k1 k2 only: cameras with more get ``undistorted/<name>`` in a
+    distortion-free camera with f = (fx + fy) / 2 and the principal point at the image centre, and
+    ``list.txt`` names those images (when every camera fits, the photos' own names are kept and nothing
+    is resampled).
+    """
+    import cv2
+
+    from ..formats import read_image
+    from ..formats.bundler import bundler_from_camera, write_bundler
+    from ..formats.cameras import atomic_write
+    from ..formats.pmvs import undistorted_camera, write_pmvs_cameras
+
+    def save(path: Path, img) -> Path:
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])
+        if not ok:
+            raise InputError("cannot encode the resampled photo", path=path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return atomic_write(path, buf.tobytes())
+
+    if fmt == "pmvs":
+        paths = write_pmvs_cameras(folder, cams, undistort=True, image_names=names)
+        say(f"cameras/pmvs: undistorting {len(cams)} photos into visualize/")
+        for i, (c, n) in enumerate(zip(cams, names)):
+            img = read_image(photos / n, "photo")
+            paths.append(save(folder / "visualize" / f"{i:08d}.jpg", c.undistort_image(img, undistorted_camera(c))))
+        return paths
+    fits = []
+    for c in cams:
+        try:
+            bundler_from_camera(c)
+            fits.append(True)
+        except InputError:
+            fits.append(False)
+    if all(fits):
+        return write_bundler(folder, cams, image_names=names)
+    out_cams, out_names, paths = [], [], []
+    say(f"cameras/bundler: {fits.count(False)} of {len(cams)} cameras do not fit Bundler's model; resampling "
+        "every photo into a centred, distortion-free camera (undistorted/)")
+    for c, n in zip(cams, names):
+        f = 0.5 * (c.fx + c.fy)
+        tgt = c.copy(fx=f, fy=f, cx=(c.width - 1) / 2.0, cy=(c.height - 1) / 2.0, dist=np.zeros(5))
+        paths.append(save(folder / "undistorted" / n, c.undistort_image(read_image(photos / n, "photo"), tgt)))
+        out_cams.append(tgt)
+        out_names.append(f"undistorted/{n}")
+    return write_bundler(folder, out_cams, image_names=out_names) + paths
+
+
 def _publish(project: Project, src: Path, dst: Path) -> None:
     """Copy the exported camera files into PROJECT/cameras (replacing the previous ones atomically)."""
     import os
@@ -552,7 +624,13 @@ def _publish(project: Project, src: Path, dst: Path) -> None:
     tmp = dst.with_name(f".{dst.name}.tmp{os.getpid()}")
     if tmp.exists():
         shutil.rmtree(tmp)
-    shutil.copytree(src, tmp)
+    def link_or_copy(a, b):  # the step's files stay in work/: hard links cost no space (resampled photos)
+        try:
+            os.link(a, b)
+        except OSError:
+            shutil.copy2(a, b)
+
+    shutil.copytree(src, tmp, copy_function=link_or_copy)
     if dst.exists():
         old = dst.with_name(f".{dst.name}.old{os.getpid()}")
         os.replace(dst, old)

@@ -76,6 +76,13 @@ class TextureConfig:
     fill_cell: int = 4  # texels of each constant-colour cell of a face no view sees
     seed: int = 0
 
+    def __post_init__(self):
+        mp = self.max_page
+        if not isinstance(mp, int) or mp < 256 or mp & (mp - 1):
+            raise InputError(f"max_page must be a power of two ≥ 256, got {mp}", field="max_page")
+        if not 0 < self.texel_scale <= 4:
+            raise InputError(f"texel_scale must be in (0, 4], got {self.texel_scale}", field="texel_scale")
+
 
 @dataclass
 class TexturedResult:
@@ -101,8 +108,6 @@ def texture_mesh(mesh: Mesh, cameras, images, config: TextureConfig | None = Non
     cfg = config or TextureConfig()
     if mesh.n_faces == 0:
         raise InputError("mesh has no faces to texture", path=mesh.source or None)
-    if not 0 < cfg.texel_scale <= 4:
-        raise InputError(f"texel_scale must be in (0, 4], got {cfg.texel_scale}", field="texel_scale")
     times: dict = {}
     t0 = time.perf_counter()
 
