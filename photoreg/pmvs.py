@@ -281,7 +281,8 @@ def mesh_points(points: OrientedPoints, config: PmvsConfig | None = None, progre
     if progress is not None:
         progress(0, 1, f"meshing ({cfg.mesher})")
     if cfg.mesher == "poisson":
-        m, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=int(cfg.poisson_depth))
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):  # its FEMTree warnings
+            m, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=int(cfg.poisson_depth))
         dens = np.asarray(dens)
         v = np.asarray(m.vertices)
         dist, _ = cKDTree(xyz).query(v)

@@ -6,7 +6,9 @@ An algorithm calls ``progress(done, total, message)``; ``None`` means silent. Th
 
 from __future__ import annotations
 
+import logging
 import sys
+import time
 from collections.abc import Callable, Iterable
 
 ProgressFn = Callable[[int, int, str], None]
@@ -14,6 +16,26 @@ ProgressFn = Callable[[int, int, str], None]
 
 def silent(done: int, total: int, message: str = "") -> None:  # noqa: ARG001
     return None
+
+
+class _Lines:
+    """Progress for a log file (stderr not a terminal): a line at most every ``every`` seconds."""
+
+    def __init__(self, desc: str, every: float = 10.0):
+        self.desc = desc
+        self.every = every
+        self._t0 = self._last = time.monotonic()
+
+    def __call__(self, done: int, total: int, message: str = "") -> None:
+        now = time.monotonic()
+        finished = total > 0 and done >= total
+        if now - self._last >= self.every or (finished and now - self._t0 >= self.every):
+            self._last = now
+            pct = f" ({100.0 * done / total:.0f} %)" if total > 0 else ""
+            logging.getLogger("photoreg.progress").info("%s: %d/%d%s%s, %.0f s", self.desc, done, total, pct,
+                                                        f" {message}" if message else "", now - self._t0)
+        if finished:
+            self._t0 = self._last = now
 
 
 class _Bar:
@@ -39,8 +61,13 @@ class _Bar:
 
 
 def bar(desc: str) -> ProgressFn:
-    """A tqdm-backed progress callback (hidden when stderr is not a terminal)."""
-    return _Bar(desc)
+    """A tqdm-backed progress callback on a terminal; when stderr is not one (a log file), a log line
+    at most every 10 s."""
+    try:
+        tty = sys.stderr.isatty()
+    except (AttributeError, ValueError):
+        tty = False
+    return _Bar(desc) if tty else _Lines(desc)
 
 
 def track(items: Iterable, total: int | None = None, desc: str = "", progress: ProgressFn | None = None):

@@ -110,7 +110,8 @@ def read_pmvs_camera(path, image_size: tuple[int, int] | None = None, name: str 
     if image_size is None:
         img = _image_for(path)
         if img is None:
-            raise InputError("no visualize/ image next to txt/ to give the image size; pass image_size=(w, h)",
+            raise InputError("no visualize/ image next to txt/ to give the image size (PMVS reads its images from "
+                             "visualize/NNNNNNNN.jpg; put them there, or pass image_size=(w, h) from Python)",
                              path=path, field="image_size")
         image_size = _probe_size(img)
     if name is None:
@@ -636,7 +637,11 @@ def read_pmvs_folder(folder, option: str | None = None, *, read_bundler_cameras:
         if (models / f"{opt}.pset").is_file():
             pset = read_pmvs_pset(models / f"{opt}.pset")
     if points is None and pset is None and patches is None:
-        raise InputError(f"no model in {models} (expected <option>.ply, .pset or .patch)", path=models)
+        have = sorted({q.stem for q in models.glob("*") if q.suffix in (".ply", ".pset", ".patch")}) \
+            if models.is_dir() else []
+        raise InputError(f"no model {opt or '<option>'}.ply / .pset / .patch in {models}"
+                         + (f"; the models there: {', '.join(have)} (choose one with --option)" if have else ""),
+                         path=models, field="option")
     if points is None:
         points = pset if pset is not None else OrientedPoints(patches.positions.copy(), patches.normals.copy(),
                                                               source=patches.source)
