@@ -109,9 +109,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"photoreg {__version__}")
     p.add_argument("--debug", action="store_true", help="show tracebacks and debug logging")
     p.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
+    # the same two flags after the subcommand (photoreg register -q PROJECT); absent there, they leave
+    # the top-level values alone
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks and debug "
+                        "logging")
+    common.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
+                        help="warnings and errors only")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     for name, (hlp, add, _run) in COMMANDS.items():
-        sp = sub.add_parser(name, help=hlp, description=hlp)
+        sp = sub.add_parser(name, help=hlp, description=hlp, parents=[common])
         add(sp)
     return p
 

@@ -20,7 +20,7 @@ import types
 import typing
 from pathlib import Path
 
-from .errors import ConfigError
+from .errors import ConfigError, PhotoregError
 
 __all__ = ["from_dict", "load_toml", "to_dict"]
 
@@ -69,9 +69,11 @@ def _check_type(value, tp, where: str, source):
 
 def from_dict(cls, data: dict | None, *, source=None, prefix: str = ""):
     """Build dataclass ``cls`` from ``data``; unknown keys raise :class:`ConfigError`."""
-    data = dict(data or {})
+    if data is None:
+        data = {}
     if not isinstance(data, dict):
         raise ConfigError(f"expected a table, got {data!r}", path=source, field=prefix or None)
+    data = dict(data)
     hints = typing.get_type_hints(cls)
     names = [f.name for f in dataclasses.fields(cls) if f.init]
     unknown = sorted(set(data) - set(names))
@@ -80,7 +82,12 @@ def from_dict(cls, data: dict | None, *, source=None, prefix: str = ""):
                           field=(prefix + "." if prefix else "") + unknown[0])
     kwargs = {k: _check_type(v, hints.get(k, typing.Any), (prefix + "." if prefix else "") + k, source)
               for k, v in data.items()}
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except PhotoregError as e:  # a value check of the class: name the file it came from
+        if e.path is not None or source is None:
+            raise
+        raise ConfigError(e.message, path=source, field=e.field) from None
 
 
 def to_dict(obj) -> dict:

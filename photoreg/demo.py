@@ -14,7 +14,7 @@ from pathlib import Path
 def run_demo(folder, *, seed: int = 0, n_photos: int = 12, quick: bool = False, echo=print) -> int:
     from .camera import Camera
     from .pipeline import write_json_atomic
-    from .pipeline.register import evaluate_against_ground_truth, register_project
+    from .pipeline.register import register_project
     from .progress import bar
     from .synthetic import make_grotto
 
@@ -32,9 +32,8 @@ def run_demo(folder, *, seed: int = 0, n_photos: int = 12, quick: bool = False, 
     gt = json.loads(gt_path.read_text())
     gt_cams = {Path(c.get("image", c["name"])).name: Camera.from_dict(c) for c in gt["cameras"]}
     echo(f"scene ready in {time.perf_counter() - t0:.1f} s; registering the photos (no poses given)")
-    rep = register_project(folder, echo=echo, progress=bar("register"))
-    ev = evaluate_against_ground_truth({n: Camera.from_dict(d) for n, d in rep["cameras"].items()}, gt_cams)
-    rep["ground_truth"] = ev
+    rep = register_project(folder, echo=echo, progress=bar("register"), ground_truth=gt_cams)
+    ev = rep["ground_truth"]
     write_json_atomic(folder / "report" / "ground_truth_errors.json", ev)
     echo("")
     echo(f"registered {ev['registered']} of {ev['total']} photos")

@@ -180,3 +180,49 @@ def test_cli_info_reads_camera_folders_and_glb(tmp_path):
     export_glb(m, tmp_path / "m.glb")
     r = _cli("info", str(tmp_path / "m.glb"))
     assert r.returncode == 0 and "type: mesh" in r.stdout and "triangles: 1" in r.stdout, r.stdout + r.stderr
+
+
+@pytest.mark.parametrize("toml, want", [
+    ("[sfm]\nfoo = 1\n", "[sfm.foo] unknown key"),
+    ("register = 5\n", "[register] must be a table"),
+    ('[sfm]\nfeatures = "banana"\n', "[sfm.features] 'banana' is not one of"),
+    ('[register]\nattribute = "banana"\n', "[register.attribute]"),
+    ("[register]\nmax_control = -5\n", "[register.max_control]"),
+    ("[register]\nseeds = 0\n", "[register.seeds]"),
+])
+def test_register_config_errors_name_the_file_and_key_before_any_work(tmp_path, toml, want):
+    """They were tracebacks ([sfm] unknown key, a non-table), or an SfM failure after the photos were read
+    (an [sfm] value: the run then went on photo by photo), or lacked the file."""
+    proj = tmp_path / "p"
+    (proj / "photos").mkdir(parents=True)
+    (proj / "photoreg.toml").write_text(toml)
+    r = _cli("register", str(proj))
+    assert r.returncode == 2 and want in r.stderr and "photoreg.toml" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_register_refuses_two_scan_files_and_a_damaged_one_before_sfm(tmp_path, shared_data):
+    proj = tmp_path / "p"
+    (proj / "photos").mkdir(parents=True)
+    (proj / "scan").mkdir()
+    (proj / "scan" / "a.ptx").write_text("hello\n")
+    import cv2
+    import numpy as np
+
+    cv2.imwrite(str(proj / "photos" / "IMG_0001.jpg"), np.zeros((64, 64, 3), np.uint8))
+    r = _cli("register", str(proj))
+    assert r.returncode == 2 and "a.ptx" in r.stderr and "PTX header" in r.stderr, r.stderr
+    assert "structure from motion" not in r.stdout
+    (proj / "scan" / "b.las").write_bytes(b"LASF")
+    r = _cli("register", "-q", str(proj))  # the flags also work after the subcommand
+    assert r.returncode == 2 and "2 scan files" in r.stderr, r.stderr
+
+
+def test_wall_check_fraction_outside_0_1_is_refused():
+    from photoreg.errors import InputError
+    from photoreg.planar.wall import WallConfig
+
+    for bad in (1.5, -0.2, 1.0):
+        with pytest.raises(InputError, match="check_fraction"):
+            WallConfig(check_fraction=bad)
+    assert WallConfig(check_fraction=0.0).check_fraction == 0.0

@@ -569,3 +569,18 @@ def test_pts_variants_and_dispatch(tmp_path):
     (tmp_path / "empty.ptx").write_text("")
     with pytest.raises(InputError, match="empty"):
         load_scan(tmp_path / "empty.ptx")
+
+
+def test_ply_scan_keeps_its_grid_and_station(tmp_path):
+    """The PLY photoreg writes for a structured scan holds row/column and the station (comments): both come
+    back, so a PLY project gets the station panorama and the native grid image like an E57 one."""
+    from photoreg.formats import load_scan
+    from photoreg.synthetic import make_grotto, write_scan_file
+
+    scan = make_grotto(1, n_photos=1, scale=0.25, scan_step_deg=1.0).scan
+    p = tmp_path / "scan.ply"
+    write_scan_file(p, scan)
+    back = load_scan(p)
+    assert back.grid_shape == scan.grid_shape and np.array_equal(back.grid, scan.grid)
+    assert np.abs(back.station - scan.station).max() < 1e-12
+    assert np.abs(back.xyz - scan.xyz).max() < 1e-6

@@ -51,7 +51,7 @@ def registered(grotto_project, tmp_path_factory):
 
     cv2.imwrite(str(root / "photos" / "IMG_9999.jpg"), rng.integers(0, 255, (600, 800, 3), dtype=np.uint8))
     t0 = time.perf_counter()
-    rep = register_project(root, config=RegisterConfig(seeds=3))
+    rep = register_project(root, config=RegisterConfig(seeds=3), ground_truth=_gt(root))
     return root, rep, time.perf_counter() - t0
 
 
@@ -79,7 +79,8 @@ def test_skipped_photos_are_named_with_reasons(registered):
     _, rep, _ = registered
     assert "IMG_9998.jpg" in rep["skipped"] and "unreadable" in rep["skipped"]["IMG_9998.jpg"]
     assert "IMG_9999.jpg" in rep["skipped"]
-    assert (Path(rep["project"]) / "report" / "report.html").is_file()
+    html = (Path(rep["project"]) / "report" / "report.html").read_text()
+    assert "Against ground truth" in html and rep["ground_truth"]["registered"] == N_PHOTOS
 
 
 def test_camera_files_are_read_back(registered):
@@ -206,3 +207,21 @@ def test_direct_refinement_step_reuses_earlier_steps_and_reports_per_photo(regis
     for n in set(before) - set(names):  # photos not asked for are untouched
         assert np.allclose(after[n].R, before[n].R) and np.allclose(after[n].center, before[n].center)
     assert evaluate_against_ground_truth(after, gt)["median"]["rotation_deg"] < 0.1
+
+
+def test_resume_depends_neither_on_the_path_spelling_nor_on_the_export_formats(registered, monkeypatch, caplog):
+    """The project run again by a relative path, with other export formats: steps 01–06 are reused (the
+    fingerprints held the path as typed, and the formats, so SfM or the control step ran again); only
+    the export runs."""
+    import logging
+
+    from photoreg.pipeline.register import STEPS, RegisterConfig, register_project
+
+    root, _, _ = registered
+    monkeypatch.chdir(root.parent)
+    with caplog.at_level(logging.INFO, logger="photoreg.pipeline"):
+        register_project(Path(root.name), config=RegisterConfig(seeds=3, formats=["colmap", "opencv"]))
+    reused = {s for s in STEPS if any(f"step {s}: already done" in m for m in caplog.messages)}
+    assert reused == set(STEPS) - {"07_export"}, sorted(reused)
+    assert sorted(p.name for p in (root / "cameras").iterdir()) == ["colmap", "opencv"]
+    register_project(root, config=RegisterConfig(seeds=3))  # the other tests read every format

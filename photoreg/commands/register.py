@@ -15,6 +15,8 @@ def add_arguments(p):
                    help="rerun from this step (01_sfm, 02_seeds, 03_transfer, 04_control, 05_adjust, 06_direct, "
                         "07_export)")
     p.add_argument("--formats", help="comma-separated camera formats (default: all)")
+    p.add_argument("--strict", action="store_true", help="exit with status 3 when any photo was skipped (default: "
+                   "only when none was oriented)")
     p.add_argument("--direct", action="store_true",
                    help="refine each photo directly against the scan (MI + edges) as the last step")
 
@@ -45,7 +47,9 @@ def run(args) -> int:
         print(f"  skipped {n}: {why}")
     print(f"cameras: {Path(args.project) / 'cameras'}")
     print(f"report:  {Path(args.project) / 'report' / 'report.html'}")
-    return 0 if rep["registered"] else 3
+    if not rep["registered"] or (args.strict and rep["skipped"]):
+        return 3
+    return 0
 
 
 register("register", "orient every photo of a project in the scan frame; write camera files and a report",

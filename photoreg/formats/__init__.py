@@ -166,6 +166,9 @@ def detect_scan_format(path) -> str:
                          f"not of that format", path=path)
     if _looks_like_ptx(head):
         return "ptx"
+    if by_suffix == "ptx":
+        raise InputError(f"has the .ptx suffix but does not start with a PTX header (columns, rows, scanner "
+                         f"position and axes, a 4×4 transform; starts with {head[:16]!r})", path=path)
     if by_suffix is not None:
         return by_suffix
     if _looks_like_text_points(head):

@@ -12,6 +12,10 @@ Conventions:
 * ``intensity_range`` is the range of the property's integer type (e.g. uchar → 0..255) and
   ``None`` for float properties (PLY declares no limits).
 * A PLY with faces is read as its vertices (the faces are ignored).
+* Structured scans: ``row column`` integer properties give the scan grid (its shape from a
+  ``comment photoreg_grid_shape R C`` or the largest indices), ``comment photoreg_station`` + 16
+  numbers the station pose (4×4, scanner → world), as :func:`photoreg.synthetic.write_scan_file`
+  writes them.
 """
 
 from __future__ import annotations
@@ -92,4 +96,24 @@ def read_ply_points(path) -> list[Scan]:
             normals = np.stack([np.asarray(v[props[c]], dtype=np.float32) for c in trio], axis=1)
             break
 
-    return [Scan(xyz, intensity, rgb, normals, source=str(path), name=path.stem, intensity_range=irange)]
+    grid = grid_shape = station = None
+    if "row" in props and "column" in props:
+        grid = np.stack([np.asarray(v[props["row"]], dtype=np.int64), np.asarray(v[props["column"]], dtype=np.int64)],
+                        axis=1)
+    for c in ply.comments:
+        tok = c.split()
+        try:
+            if tok[:1] == ["photoreg_station"] and len(tok) == 17:
+                station = np.array([float(x) for x in tok[1:]]).reshape(4, 4)
+            elif tok[:1] == ["photoreg_grid_shape"] and len(tok) == 3:
+                grid_shape = (int(tok[1]), int(tok[2]))
+        except ValueError:
+            raise InputError(f"comment {c!r} holds non-numbers", path=path, field=tok[0]) from None
+    if grid is not None and grid_shape is None and len(grid):
+        grid_shape = (int(grid[:, 0].max()) + 1, int(grid[:, 1].max()) + 1)
+    if grid is not None and (len(grid) == 0 or grid.min() < 0 or grid[:, 0].max() >= grid_shape[0]
+                             or grid[:, 1].max() >= grid_shape[1]):
+        log.warning("%s: row/column properties outside the grid %s; grid ignored", path, grid_shape)
+        grid = grid_shape = None
+    return [Scan(xyz, intensity, rgb, normals, source=str(path), name=path.stem, intensity_range=irange,
+                 grid=grid, grid_shape=grid_shape, station=station)]

@@ -79,6 +79,12 @@ class Project:
         if not files:
             raise InputError(f"project has no scan (expected scan/ with one of {sorted(SCAN_SUFFIXES)})",
                              path=self.root, field="scan")
+        if len(files) > 1:
+            raise InputError(f"scan/ holds {len(files)} scan files ({', '.join(p.name for p in files[:5])}); a project "
+                             "has one (an E57 may hold every station): keep one", path=d, field="scan")
+        from ..formats import detect_scan_format
+
+        detect_scan_format(files[0])  # a damaged or mislabelled file is named now, not after SfM
         return files[0]
 
     def mesh_path(self) -> Path | None:
@@ -97,15 +103,26 @@ class Project:
         return json.loads(p.read_text()) if p.is_file() else {}
 
 
-def fingerprint(paths: list[Path], config: dict | None = None) -> str:
-    """Cheap fingerprint of input files (path, size, mtime) and a configuration."""
+def fingerprint(paths: list[Path], config: dict | None = None, root: Path | None = None) -> str:
+    """Cheap fingerprint of input files (path, size, mtime) and a configuration.
+
+    Paths count relative to ``root`` (the project folder; else resolved), so a project keeps its finished
+    steps however its path is spelled (``register demo`` vs ``register /abs/demo``) and when it is moved
+    with its files' times (``mv``, ``cp -a``)."""
     h = hashlib.sha256()
+    base = Path(root).resolve() if root is not None else None
     for p in sorted(Path(x) for x in paths):
+        key = Path(p).resolve()
+        if base is not None:
+            try:
+                key = key.relative_to(base)
+            except ValueError:
+                pass
         try:
             st = p.stat()
-            h.update(f"{p}|{st.st_size}|{st.st_mtime_ns}".encode())
+            h.update(f"{key}|{st.st_size}|{st.st_mtime_ns}".encode())
         except FileNotFoundError:
-            h.update(f"{p}|missing".encode())
+            h.update(f"{key}|missing".encode())
     h.update(json.dumps(config or {}, sort_keys=True, default=str).encode())
     return h.hexdigest()[:16]
 

@@ -62,7 +62,8 @@ class RegisterConfig:
     locate_max_size: int | None = None
     #: control points per photo kept for the adjustment (best NCC first)
     max_control: int = 3000
-    #: refine intrinsics (focal, k1, k2) in the final adjustment
+    #: refine intrinsics (focal and the distortion of the [sfm] camera_model: SIMPLE_RADIAL k1 only) in the final
+    #: adjustment
     refine_intrinsics: bool = True
     #: refine the principal point too, in locating and in the adjustment (SfM puts it at the image
     #: centre; a 2 px error there turned into a 0.26° rotation error on the synthetic grotto)
@@ -104,6 +105,19 @@ class RegisterConfig:
         bad = sorted(set(self.formats) - set(CAMERA_FORMATS))
         if bad:
             raise InputError(f"unknown camera formats {bad}; valid: {CAMERA_FORMATS}", field="register.formats")
+        if self.attribute not in ("auto", "intensity", "rgb"):
+            raise InputError(f"attribute {self.attribute!r} is not one of auto, intensity, rgb",
+                             field="register.attribute")
+        if self.max_control < 6:
+            raise InputError(f"max_control must be ≥ 6 (a resection needs 6 points), got {self.max_control}",
+                             field="register.max_control")
+        if self.locate_max_size is not None and self.locate_max_size < 64:
+            raise InputError(f"locate_max_size must be ≥ 64 or None, got {self.locate_max_size}",
+                             field="register.locate_max_size")
+        from ..config import from_dict
+        from ..sfm import SfMConfig
+
+        from_dict(SfMConfig, self.sfm, prefix="sfm")  # [sfm]: unknown keys, types and values, before any work
 
 
 def load_config(project: Project) -> RegisterConfig:
@@ -119,8 +133,16 @@ def load_config(project: Project) -> RegisterConfig:
 
         raise ConfigError(f"unknown table(s) {unknown}; valid tables: {', '.join(tables)}",
                           path=project.config_path, field=unknown[0])
+    for t in ("register", "sfm"):
+        if t in data and not isinstance(data[t], dict):
+            from ..errors import ConfigError
+
+            raise ConfigError(f"must be a table, got {data[t]!r}", path=project.config_path, field=t)
     reg = dict(data.get("register", {}))
     if "sfm" in data:
+        from ..sfm import SfMConfig
+
+        from_dict(SfMConfig, data["sfm"], source=project.config_path, prefix="sfm")
         reg["sfm"] = data["sfm"]
     return from_dict(RegisterConfig, reg, source=project.config_path, prefix="register")
 
@@ -193,8 +215,11 @@ def _resection_record(res) -> dict:
 
 # ------------------------------------------------------------------------------------------- the job
 def register_project(root, *, config: RegisterConfig | None = None, force_from: str | None = None,
-                     echo=None, progress=None) -> dict:
-    """Run (or resume) the registration of a project folder. Returns the final report dict."""
+                     echo=None, progress=None, ground_truth: dict | None = None) -> dict:
+    """Run (or resume) the registration of a project folder. Returns the final report dict.
+
+    ``ground_truth`` ({photo name: Camera}, e.g. a synthetic scene's): the report also holds the errors
+    against it (:func:`evaluate_against_ground_truth`, ``report["ground_truth"]``)."""
     from ..formats import load_scan
     from ..mesh import read_mesh
 
@@ -215,9 +240,10 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
 
     inputs = [*photos, scan_path] + ([mesh_path] if mesh_path else [])
     cfg_d = dataclasses.asdict(cfg)
-    fp_prev = fingerprint(inputs, cfg_d)
+    fp_prev = fingerprint(inputs, root=project.root, config=cfg_d)
     direct_keys = ("direct_refine", "direct_min_control", "direct_photos", "direct")
     cfg_direct = {k: cfg_d.pop(k) for k in direct_keys}  # only steps 06 and later depend on these
+    cfg_export = {"formats": cfg_d.pop("formats")}  # and only the export on these
     t_all = time.perf_counter()
     skipped: dict[str, str] = {}
 
@@ -271,7 +297,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         save_model(model, tmp / "model")
         return {**model.summary()}
 
-    fp = fingerprint(inputs, {"sfm": cfg.sfm})
+    fp = fingerprint(inputs, root=project.root, config={"sfm": cfg.sfm})
     try:
         sfm_summary, _ = run_step(project, "01_sfm", step_sfm, fingerprint_=fp)
         sfm_ok = True
@@ -327,7 +353,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                                     + "; ".join(f"{k}: {v}" for k, v in tried.items()))
         return {"located": sorted(located), "failed": tried}
 
-    fp = fingerprint(inputs, cfg_d)
+    fp = fingerprint(inputs, root=project.root, config=cfg_d)
     seeds_summary, _ = run_step(project, "02_seeds", step_seeds, fingerprint_=fp)
     seeds = json.loads((project.step_dir("02_seeds") / "seeds.json").read_text())["located"]
     seed_cams = {n: Camera.from_dict(r["camera"]) for n, r in seeds.items()}
@@ -428,7 +454,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                 "replaced": sorted(n for n, r in records.items() if r.get("used"))}
 
     direct_summary, _ = run_step(project, "06_direct", step_direct, fingerprint_=fingerprint(
-        inputs, {**cfg_d, **cfg_direct, "cams": [c.to_dict() for c in final_cams.values()]}))
+        inputs, root=project.root, config={**cfg_d, **cfg_direct, "cams": [c.to_dict() for c in final_cams.values()]}))
     ddir = project.step_dir("06_direct")
     direct_records = json.loads((ddir / "direct.json").read_text())
     final_cams = {d["name"]: Camera.from_dict(d) for d in json.loads((ddir / "cameras.json").read_text())["cameras"]}
@@ -462,7 +488,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         return {"formats": written}
 
     export_summary, _ = run_step(project, "07_export", step_export, fingerprint_=fingerprint(
-        inputs, {**cfg_d, "cams": [c.to_dict() for c in final_cams.values()]}))
+        inputs, root=project.root, config={**cfg_d, **cfg_export, "cams": [c.to_dict() for c in final_cams.values()]}))
     _publish(project, project.step_dir("07_export") / "cameras", project.cameras_dir)
 
     report = {"project": str(project.root), "scan": scan_path.name, "photos": len(photos),
@@ -473,6 +499,8 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
               "cameras": {n: c.to_dict() for n, c in final_cams.items()},
               "per_image": _per_image(final_cams, control, control_json, adjust_summary, direct_records),
               "seconds": round(time.perf_counter() - t_all, 2), "fingerprint": fp_prev}
+    if ground_truth:
+        report["ground_truth"] = evaluate_against_ground_truth(final_cams, ground_truth)
     try:
         from ..report import write_report
 

@@ -1332,6 +1332,14 @@ class WallConfig:
     max_manual_distance: float = 0.1
     seed: int = 0
 
+    def __post_init__(self):
+        if not 0.0 <= self.check_fraction < 1.0:
+            raise InputError(f"check_fraction must be in [0, 1), got {self.check_fraction}",
+                             field="wall.check_fraction")
+        if not self.ortho_pixel_size >= 0:
+            raise InputError(f"ortho_pixel_size must be ≥ 0 (metres; 0: the scan's spacing), got "
+                             f"{self.ortho_pixel_size}", field="wall.ortho_pixel_size")
+
 
 @dataclass(eq=False)
 class WallResult:
