@@ -156,22 +156,50 @@ def test_killed_run_resumes_from_last_finished_step(grotto_project, tmp_path):
     cmd = [sys.executable, "-m", "photoreg", "-q", "register", str(root), "--seeds", "2"]
     p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     done = root / "work" / "01_sfm" / "step.json"
+
+    def checkpoints():  # photos the control step has finished (its per-photo checkpoints)
+        return sorted(q.stem for d in (root / "work").glob(".04_control.partial-*") for q in d.glob("*.json"))
+
     t0 = time.time()
-    while not done.exists() and p.poll() is None and time.time() - t0 < 600:
-        time.sleep(0.5)
-    assert done.exists(), "the SfM step did not finish"
+    while len(checkpoints()) < 2 and p.poll() is None and time.time() - t0 < 900:
+        time.sleep(0.2)
     os.killpg(p.pid, signal.SIGKILL)
     p.wait()
+    kept = checkpoints()
+    assert done.exists() and len(kept) >= 2, ("the run did not reach the control step", kept)
     first = json.loads(done.read_text())["finished"]
     mtime = done.stat().st_mtime_ns
     assert not (root / "work" / "07_export").exists()
-    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1200)
+    r = subprocess.run(cmd[:3] + cmd[4:], env=env, capture_output=True, text=True, timeout=1200)  # not quiet
     assert r.returncode == 0, r.stderr[-2000:]
     assert done.stat().st_mtime_ns == mtime and json.loads(done.read_text())["finished"] == first
+    # the photos the killed run had finished in the control step are not located again
+    again = [ln for ln in r.stdout.splitlines() if ln.strip().startswith("control ")]
+    assert not [n for n in kept if any(f"control {n}:" in ln for ln in again)], (kept, again)
+    assert len(again) == N_PHOTOS - len(kept), (kept, again)
+    assert not checkpoints()
     assert (root / "work" / "07_export" / "step.json").is_file()
     assert (root / "cameras" / "colmap").is_dir()
     # the killed step's temporary folder is cleaned up by the rerun
     assert not [d.name for d in (root / "work").iterdir() if ".tmp" in d.name]
+
+
+def test_resume_depends_neither_on_the_path_spelling_nor_on_the_export_formats(registered, monkeypatch, caplog):
+    """The project run again by a relative path, with other export formats: steps 01–06 are reused (the
+    fingerprints held the path as typed, and the formats, so SfM or the control step ran again); only
+    the export runs."""
+    import logging
+
+    from photoreg.pipeline.register import STEPS, RegisterConfig, register_project
+
+    root, _, _ = registered
+    monkeypatch.chdir(root.parent)
+    with caplog.at_level(logging.INFO, logger="photoreg.pipeline"):
+        register_project(Path(root.name), config=RegisterConfig(seeds=3, formats=["colmap", "opencv"]))
+    reused = {s for s in STEPS if any(f"step {s}: already done" in m for m in caplog.messages)}
+    assert reused == set(STEPS) - {"07_export"}, sorted(reused)
+    assert sorted(p.name for p in (root / "cameras").iterdir()) == ["colmap", "opencv"]
+    register_project(root, config=RegisterConfig(seeds=3))  # the other tests read every format
 
 
 def test_direct_refinement_step_reuses_earlier_steps_and_reports_per_photo(registered):
@@ -208,20 +236,3 @@ def test_direct_refinement_step_reuses_earlier_steps_and_reports_per_photo(regis
         assert np.allclose(after[n].R, before[n].R) and np.allclose(after[n].center, before[n].center)
     assert evaluate_against_ground_truth(after, gt)["median"]["rotation_deg"] < 0.1
 
-
-def test_resume_depends_neither_on_the_path_spelling_nor_on_the_export_formats(registered, monkeypatch, caplog):
-    """The project run again by a relative path, with other export formats: steps 01–06 are reused (the
-    fingerprints held the path as typed, and the formats, so SfM or the control step ran again); only
-    the export runs."""
-    import logging
-
-    from photoreg.pipeline.register import STEPS, RegisterConfig, register_project
-
-    root, _, _ = registered
-    monkeypatch.chdir(root.parent)
-    with caplog.at_level(logging.INFO, logger="photoreg.pipeline"):
-        register_project(Path(root.name), config=RegisterConfig(seeds=3, formats=["colmap", "opencv"]))
-    reused = {s for s in STEPS if any(f"step {s}: already done" in m for m in caplog.messages)}
-    assert reused == set(STEPS) - {"07_export"}, sorted(reused)
-    assert sorted(p.name for p in (root / "cameras").iterdir()) == ["colmap", "opencv"]
-    register_project(root, config=RegisterConfig(seeds=3))  # the other tests read every format

@@ -32,6 +32,7 @@ import json
 import logging
 import math
 import os
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -70,6 +71,9 @@ class RegisterConfig:
     refine_principal_point: bool = True
     #: camera file formats written to cameras/
     formats: list = field(default_factory=lambda: list(CAMERA_FORMATS))
+    #: photos SfM could not place get the automatic viewpoint search against the scan (minutes each);
+    #: false: they are skipped with SfM's reason
+    search_unplaced: bool = True
     #: SfM options (photoreg.sfm.SfMConfig fields)
     sfm: dict = field(default_factory=dict)
     #: attribute rendered for matching ("intensity", "rgb" or "auto": intensity, else colour)
@@ -237,6 +241,8 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         from . import invalidate_after
 
         invalidate_after(project, STEPS, force_from)
+        for stale in project.work.glob(".04_control.partial-*"):  # per-photo checkpoints of the control step
+            shutil.rmtree(stale, ignore_errors=True)
 
     inputs = [*photos, scan_path] + ([mesh_path] if mesh_path else [])
     cfg_d = dataclasses.asdict(cfg)
@@ -383,20 +389,38 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         starts.update({n: c for n, c in seed_cams.items() if n not in starts})
         out, rep = {}, {}
         names = [p.name for p in readable]
+        # per-photo checkpoints: a killed run keeps the photos it finished (the step publishes as a whole)
+        partial = project.work / f".04_control.partial-{fp}"
+        partial.mkdir(parents=True, exist_ok=True)
         for i, name in enumerate(names):
             if progress:
                 progress(i, len(names), name)
-            img = _read_photo(project.root / "photos" / name)
+            done = partial / f"{name}.json"
+            if done.is_file():
+                rec = json.loads(done.read_text())
+                rep[name] = rec["report"]
+                if rec.get("located") is not None:
+                    out[name] = rec["located"]
+                    shutil.copy2(partial / f"{name}.npz", tmp / f"{name}.npz")
+                continue
             init = starts.get(name)
+            if init is None and not cfg.search_unplaced:
+                why = (model.unregistered.get(name) if model is not None else None) or "not in the SfM model"
+                rep[name] = {"ok": False, "reason": f"{why} (search_unplaced = false: not searched)"}
+                continue
+            img = _read_photo(project.root / "photos" / name)
             try:
                 if init is not None:
                     res = locate_photo(img, sc, init=init, mesh=mesh(), config=_locate_config(cfg))
                 else:
+                    say(f"  {name} is not in the SfM model: automatic viewpoint search against the scan (can take "
+                        "minutes; set search_unplaced = false to skip such photos)")
                     intr = moved.intrinsics.get(name) if moved is not None else None
                     res = locate_photo(img, sc, intrinsics=intr, mesh=mesh(), search=True,
                                        station=sc.station is not None, config=_locate_config(cfg))
             except RegistrationError as e:
                 rep[name] = {"ok": False, "reason": str(e)}
+                write_json_atomic(done, {"report": rep[name], "located": None})
                 continue
             inl = np.asarray(res.inliers, bool)
             uv, X = res.points2d[inl], res.points3d[inl]
@@ -406,6 +430,8 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
             np.savez_compressed(tmp / f"{name}.npz", uv=uv, xyz=X)
             out[name] = _resection_record(res)
             rep[name] = {"ok": True, "control": int(len(uv)), "rmse_px": float(res.rmse_px)}
+            shutil.copy2(tmp / f"{name}.npz", partial / f"{name}.npz")
+            write_json_atomic(done, {"report": rep[name], "located": out[name]})
             say(f"  control {name}: {len(uv)} points, RMSE {res.rmse_px:.3f} px")
         if progress:
             progress(len(names), len(names), "")
@@ -413,6 +439,8 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         return {"with_control": sorted(out), "failed": {k: v["reason"] for k, v in rep.items() if not v["ok"]}}
 
     control_summary, _ = run_step(project, "04_control", step_control, fingerprint_=fp)
+    for stale in project.work.glob(".04_control.partial-*"):  # the step is published: its checkpoints go
+        shutil.rmtree(stale, ignore_errors=True)
     cdir = project.step_dir("04_control")
     control_json = json.loads((cdir / "control.json").read_text())
     control = {}
