@@ -154,10 +154,11 @@ def run(args) -> int:
         for f in sorted(tmp.iterdir(), key=lambda p: p.name == "report.json"):
             os.replace(f, out / f.name)
         # pages of an earlier run under this name that this one did not write (fewer or other pages)
-        for old in out.glob(f"{glob.escape(args.name)}*.png"):
-            if old.name not in new and re.fullmatch(re.escape(args.name) + r"(_\d+)?\.png", old.name):
+        for old in [*out.glob(f"{glob.escape(args.name)}*.png"), out / f"{args.name}.glb"]:
+            if old.name not in new and old.is_file() and re.fullmatch(re.escape(args.name) + r"(_\d+\.png|\.png|\.glb)",
+                                                                      old.name):
                 old.unlink()
-                log.info("removed %s (a page of an earlier run)", old)
+                log.info("removed %s (written by an earlier run, not by this one)", old)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     pk = report["packing"]
