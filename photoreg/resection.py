@@ -1060,6 +1060,7 @@ class LocateConfig:
     search_min_inliers: int = 15
     search_accept_inliers: int = 40  # stop searching once a candidate has this many inliers
     search_clearance_rel: float = 0.08  # candidates closer than this × box diagonal to the scan are dropped
+    search_max_seconds: float | None = None  # stop trying candidates after this long (None: try them all)
 
     def __post_init__(self):
         if isinstance(self.resection, dict):
@@ -1126,7 +1127,13 @@ def _seed_from_panoramas(gray, scan, stations, intrinsics, cfg: LocateConfig, pr
                               "method": "auto"})
     small_cam = intrinsics.scaled(small.shape[1] / W) if intrinsics is not None else None
     best, tried = None, []
+    t0 = time.perf_counter()
     for k, (kind, T) in enumerate(stations):
+        if cfg.search_max_seconds is not None and k and time.perf_counter() - t0 > cfg.search_max_seconds:
+            tried.append({"kind": "time limit", "reason": f"search stopped after {time.perf_counter() - t0:.0f} s "
+                          f"(search_max_seconds = {cfg.search_max_seconds:g}), {k} of {len(stations)} candidates "
+                          "tried", "inliers": 0})
+            break
         if progress is not None:
             progress(k, len(stations), f"search: panorama {k + 1}/{len(stations)} ({kind})")
         pano = render_panorama(scan, station=T, width=pw, attribute=cfg.attribute, normalize=cfg.normalize)
@@ -1153,8 +1160,9 @@ def _seed_from_panoramas(gray, scan, stations, intrinsics, cfg: LocateConfig, pr
     if best is None:
         raise RegistrationError(
             f"no viewpoint found: panoramas from {len(stations)} candidate position(s) gave at most "
-            f"{max((t['inliers'] for t in tried), default=0)} verified matches (need {cfg.search_min_inliers}); "
-            "give an approximate pose (--init) or ≥ 6 control points (--control-points)")
+            f"{max((t['inliers'] for t in tried), default=0)} verified matches (need {cfg.search_min_inliers})"
+            + (f" — {tried[-1]['reason']}" if tried and tried[-1].get("kind") == "time limit" else "")
+            + "; give an approximate pose (--init) or ≥ 6 control points (--control-points)")
     cam = best.camera.scaled(W / small.shape[1])
     cam = cam.copy(width=W, height=H)
     return cam, tried

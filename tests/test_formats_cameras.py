@@ -580,3 +580,39 @@ def test_read_posed_cameras_takes_every_format_and_refuses_a_missing_pose(tmp_pa
     ours.write_text(json.dumps(d))
     with pytest.raises(InputError, match=r"\[R\].*camera 1 .*no pose"):
         read_posed_cameras(ours)
+
+
+@pytest.mark.parametrize("binary", [False, True])
+def test_colmap_points_with_tracks_read_by_pycolmap(tmp_path, binary):
+    """Points with their observations (register writes its scan control points so): pycolmap reads the
+    tracks, its own projection of each point lands on the written POINTS2D (COLMAP's +0.5 px), and the
+    ERROR column is the mean reprojection error."""
+    import pycolmap
+
+    rng = np.random.default_rng(2)
+    cams = [Camera(800, 600, 700.0, 700.0, 401.3, 298.2, dist=[0.03, 0.0, 0, 0, 0],
+                   R=rotation_from_rvec(rng.normal(0, 0.05, 3)), t=np.array([0.3 * i, 0, 0]), name=f"IMG_{i}.jpg")
+            for i in range(3)]
+    X = np.column_stack([rng.uniform(-1, 1, 200), rng.uniform(-0.7, 0.7, 200), rng.uniform(4, 6, 200)])
+    obs = []
+    for i, c in enumerate(cams):
+        pid = np.flatnonzero(rng.random(200) < 0.7 - 0.2 * i)
+        uv = c.project(X[pid]) + rng.normal(0, 0.3, (len(pid), 2))
+        obs.append((pid, uv))
+    write_cameras(tmp_path / "m", cams, "colmap-bin" if binary else "colmap", points3d=X, observations=obs)
+    rec = pycolmap.Reconstruction(str(tmp_path / "m"))
+    assert rec.num_points3D() == 200
+    seen = np.zeros(200, int)
+    for pid, _ in obs:
+        seen[pid] += 1
+    for k, p in rec.points3D.items():
+        assert p.track.length() == seen[k - 1]
+        assert np.allclose(p.xyz, X[k - 1])
+    for iid, im in rec.images.items():
+        pid, uv = obs[iid - 1]
+        pts2d = np.array([q.xy for q in im.points2D])
+        assert np.allclose(pts2d, uv + 0.5)
+        proj = np.array([rec.cameras[im.camera_id].img_from_cam(im.cam_from_world() * X[j]) for j in pid])
+        assert np.abs(proj - (cams[iid - 1].project(X[pid]) + 0.5)).max() < 1e-6
+    errs = np.array([p.error for p in rec.points3D.values()])
+    assert 0.1 < np.median(errs[seen > 0]) < 0.8  # the 0.3 px noise

@@ -92,6 +92,9 @@ def test_camera_files_are_read_back(registered):
     cams = {n: Camera.from_dict(d) for n, d in rep["cameras"].items()}
     rec = pycolmap.Reconstruction(str(root / "cameras" / "colmap"))
     assert rec.num_reg_images() == len(cams)
+    # the scan control points with their tracks: what COLMAP / OpenMVS take depth ranges from
+    assert rec.num_points3D() > 1000 and rec.compute_mean_track_length() > 1.5, rec.summary()
+    assert rec.compute_mean_reprojection_error() < 1.5, rec.summary()
     for fmt in ("colmap", "metashape", "opencv", "nerfstudio"):
         back = {c.name: c for c in read_cameras(root / "cameras" / fmt)}
         for n, c in cams.items():

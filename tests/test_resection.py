@@ -366,6 +366,18 @@ def test_locate_photo_without_a_pose_by_search(grotto):
     assert r.report["locate"]["converged"]
 
 
+def test_viewpoint_search_stops_at_its_time_limit(grotto):
+    """A photo of something else (noise) with a limit: one candidate is tried, then the search stops and the
+    error says why (register gives each photo SfM could not place 300 s by default)."""
+    import dataclasses
+
+    noise = np.random.default_rng(0).integers(0, 255, grotto.photos[0].shape, dtype=np.uint8)
+    cfg = dataclasses.replace(LocateConfig(resection=CALIBRATED.resection, search_grid=(3, 2, 2), search_ring=0),
+                              search_max_seconds=1e-6)
+    with pytest.raises(RegistrationError, match="search stopped after .* 1 of [0-9]+ candidates tried"):
+        locate_photo(noise, grotto.scan, search=True, intrinsics=grotto.cameras[0], config=cfg)
+
+
 def test_locate_command_with_control_points(grotto, tmp_path):
     """`photoreg locate` from ≥ 6 control points (painting corners), end to end with files."""
     import cv2

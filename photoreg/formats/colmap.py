@@ -198,12 +198,15 @@ def _remove_stale(folder: Path, keep_ext: str, rigs: bool) -> None:
 
 def write_colmap(folder, cameras: Sequence[Camera], *, binary: bool = False, points3d=None, colors=None,
                  image_names=None, share_intrinsics: bool = True, model: str | None = None,
-                 rigs: bool = True) -> list[Path]:
+                 rigs: bool = True, observations=None) -> list[Path]:
     """Write a COLMAP sparse model of ``cameras`` (and optional points) into ``folder``.
 
     ``share_intrinsics`` gives cameras with identical intrinsics one COLMAP camera. ``model``
     forces a COLMAP camera model for all cameras. ``rigs`` also writes rigs/frames (COLMAP ≥ 3.12).
-    Points (``points3d`` (N,3) with ``colors`` (N,3), or see :func:`split_points`) get empty tracks.
+    Points (``points3d`` (N,3) with ``colors`` (N,3), or see :func:`split_points`) get empty tracks,
+    unless ``observations`` gives them: one ``(point_index (k,), uv (k, 2))`` per camera (photoreg
+    pixels; indices into ``points3d``), written as the images' POINTS2D and the points' tracks, with
+    each point's ERROR its mean reprojection error (px) — what COLMAP / OpenMVS take depth ranges from.
     Model files of the other kind (.txt vs .bin) in ``folder`` are removed. Returns the files written.
     """
     folder = Path(folder)
@@ -215,13 +218,47 @@ def write_colmap(folder, cameras: Sequence[Camera], *, binary: bool = False, poi
                 raise InputError(f"image name {n!r} contains whitespace, which COLMAP's text format cannot hold; "
                                  "rename the image or write the binary model", field="image_names")
     pts = split_points(points3d, colors)
+    obs = _observations(observations, cameras, pts)
     cams, cam_ids = _model_layout(cameras, share_intrinsics, model)
     folder.mkdir(parents=True, exist_ok=True)
     ext = ".bin" if binary else ".txt"
     _remove_stale(folder, ext, rigs)
     writer = _write_binary_files if binary else _write_text_files
-    files = writer(cams, cameras, cam_ids, names, pts, rigs)
+    files = writer(cams, cameras, cam_ids, names, pts, rigs, obs)
     return [atomic_write(folder / (base + ext), data) for base, data in files]
+
+
+def _observations(observations, cameras, pts):
+    """Checked observations → (per image (point ids (k,), COLMAP uv (k, 2)), per point (track (m, 2) of
+    (image id, point2D index)), per point error) or None."""
+    if observations is None:
+        return None
+    if pts is None:
+        raise InputError("observations need points3d", field="observations")
+    if len(observations) != len(cameras):
+        raise InputError(f"{len(observations)} observation lists for {len(cameras)} cameras", field="observations")
+    n = len(pts[0])
+    per_img, img_ids, p2d, pid_all, err_sum = [], [], [], [], np.zeros(n)
+    for i, (c, ob) in enumerate(zip(cameras, observations), start=1):
+        pid = np.asarray(ob[0], dtype=np.int64).reshape(-1)
+        uv = np.asarray(ob[1], dtype=np.float64).reshape(-1, 2)
+        if len(pid) != len(uv) or (len(pid) and (pid.min() < 0 or pid.max() >= n)):
+            raise InputError(f"observations of camera {i}: {len(pid)} point indices (0…{n - 1} expected) for "
+                             f"{len(uv)} pixels", field="observations")
+        per_img.append((pid, uv + PIXEL_SHIFT))
+        img_ids.append(np.full(len(pid), i, np.int64))
+        p2d.append(np.arange(len(pid), dtype=np.int64))
+        pid_all.append(pid)
+        if len(pid):
+            np.add.at(err_sum, pid, np.linalg.norm(c.project(pts[0][pid]) - uv, axis=1))
+    pid_all = np.concatenate(pid_all) if pid_all else np.zeros(0, np.int64)
+    order = np.argsort(pid_all, kind="stable")
+    tracks_flat = np.stack([np.concatenate(img_ids)[order], np.concatenate(p2d)[order]], axis=1) if len(order) \
+        else np.zeros((0, 2), np.int64)
+    counts = np.bincount(pid_all, minlength=n)
+    tracks = np.split(tracks_flat, np.cumsum(counts)[:-1])
+    err = np.where(counts > 0, err_sum / np.maximum(counts, 1), -1.0)
+    return per_img, tracks, err
 
 
 def write_colmap_text(folder, cameras: Sequence[Camera], **kw) -> list[Path]:
@@ -234,7 +271,7 @@ def write_colmap_binary(folder, cameras: Sequence[Camera], **kw) -> list[Path]:
     return write_colmap(folder, cameras, binary=True, **kw)
 
 
-def _write_text_files(cams, cameras, cam_ids, names, pts, rigs):
+def _write_text_files(cams, cameras, cam_ids, names, pts, rigs, obs=None):
     n_img = len(cameras)
     out = []
     lines = ["# Camera list with one line of data per camera:", "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]",
@@ -244,20 +281,31 @@ def _write_text_files(cams, cameras, cam_ids, names, pts, rigs):
     lines = ["# Image list with two lines of data per image:",
              "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
              "#   POINTS2D[] as (X, Y, POINT3D_ID)",
-             f"# Number of images: {n_img}, mean observations per image: 0"]
+             f"# Number of images: {n_img}, mean observations per image: "
+             f"{0 if obs is None else sum(len(o[0]) for o in obs[0]) / max(n_img, 1):g}"]
     for i, (c, cid, name) in enumerate(zip(cameras, cam_ids, names), start=1):
         q = quaternion_from_rotation(c.R)
         lines.append(f"{i} {fmt_floats(q)} {fmt_floats(c.t)} {cid} {name}")
-        lines.append("")
+        if obs is None:
+            lines.append("")
+        else:
+            pid, uv = obs[0][i - 1]
+            lines.append(" ".join(f"{fmt_floats(x)} {k + 1}" for x, k in zip(uv, pid.tolist())))
     out.append(("images", "\n".join(lines) + "\n"))
     n_pts = 0 if pts is None else len(pts[0])
+    mean_track = 0 if obs is None or not n_pts else sum(len(t) for t in obs[1]) / n_pts
     lines = ["# 3D point list with one line of data per point:",
              "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
-             f"# Number of points: {n_pts}, mean track length: 0"]
+             f"# Number of points: {n_pts}, mean track length: {mean_track:g}"]
     if pts is not None:
         xyz, rgb = pts
-        lines += [f"{k} {fmt_floats(p)} {r} {g} {b} -1" for k, (p, (r, g, b)) in enumerate(zip(xyz, rgb.tolist()),
-                                                                                             start=1)]
+        if obs is None:
+            lines += [f"{k} {fmt_floats(p)} {r} {g} {b} -1" for k, (p, (r, g, b)) in
+                      enumerate(zip(xyz, rgb.tolist()), start=1)]
+        else:
+            for k, (p, (r, g, b), e, tr) in enumerate(zip(xyz, rgb.tolist(), obs[2], obs[1]), start=1):
+                trs = " ".join(f"{a} {b_}" for a, b_ in tr.tolist())
+                lines.append(f"{k} {fmt_floats(p)} {r} {g} {b} {fmt_floats([e])}" + (f" {trs}" if trs else ""))
     out.append(("points3D", "\n".join(lines) + "\n"))
     if rigs:
         lines = ["# Rig calib list with one line of data per calib:",
@@ -274,7 +322,7 @@ def _write_text_files(cams, cameras, cam_ids, names, pts, rigs):
     return out
 
 
-def _write_binary_files(cams, cameras, cam_ids, names, pts, rigs):
+def _write_binary_files(cams, cameras, cam_ids, names, pts, rigs, obs=None):
     out = []
     b = bytearray(struct.pack("<Q", len(cams)))
     for cid, m, w, h, p in cams:
@@ -283,13 +331,25 @@ def _write_binary_files(cams, cameras, cam_ids, names, pts, rigs):
     b = bytearray(struct.pack("<Q", len(cameras)))
     for i, (c, cid, name) in enumerate(zip(cameras, cam_ids, names), start=1):
         b += struct.pack("<I4d3dI", i, *quaternion_from_rotation(c.R), *c.t, cid)
-        b += name.encode("utf-8") + b"\x00" + struct.pack("<Q", 0)
+        b += name.encode("utf-8") + b"\x00"
+        if obs is None:
+            b += struct.pack("<Q", 0)
+        else:
+            pid, uv = obs[0][i - 1]
+            rec = np.zeros(len(pid), dtype=[("x", "<f8"), ("y", "<f8"), ("id", "<i8")])
+            rec["x"], rec["y"], rec["id"] = uv[:, 0], uv[:, 1], pid + 1
+            b += struct.pack("<Q", len(pid)) + rec.tobytes()
     out.append(("images", bytes(b)))
     n_pts = 0 if pts is None else len(pts[0])
     b = bytearray(struct.pack("<Q", n_pts))
     if pts is not None:
         for k, (p, c) in enumerate(zip(pts[0], pts[1].tolist()), start=1):
-            b += struct.pack("<Q3d3BdQ", k, *p, *c, -1.0, 0)
+            if obs is None:
+                b += struct.pack("<Q3d3BdQ", k, *p, *c, -1.0, 0)
+            else:
+                tr = obs[1][k - 1]
+                b += struct.pack("<Q3d3BdQ", k, *p, *c, float(obs[2][k - 1]), len(tr))
+                b += np.asarray(tr, dtype="<u4").tobytes()
     out.append(("points3D", bytes(b)))
     if rigs:
         b = bytearray(struct.pack("<Q", len(cams)))

@@ -74,6 +74,8 @@ class RegisterConfig:
     #: photos SfM could not place get the automatic viewpoint search against the scan (minutes each);
     #: false: they are skipped with SfM's reason
     search_unplaced: bool = True
+    #: the time allowed to that search per photo (s; None: every candidate viewpoint)
+    search_max_seconds: float | None = 300.0
     #: SfM options (photoreg.sfm.SfMConfig fields)
     sfm: dict = field(default_factory=dict)
     #: attribute rendered for matching ("intensity", "rgb" or "auto": intensity, else colour)
@@ -115,6 +117,9 @@ class RegisterConfig:
         if self.max_control < 6:
             raise InputError(f"max_control must be ≥ 6 (a resection needs 6 points), got {self.max_control}",
                              field="register.max_control")
+        if self.search_max_seconds is not None and not self.search_max_seconds > 0:
+            raise InputError(f"search_max_seconds must be > 0 or None, got {self.search_max_seconds}",
+                             field="register.search_max_seconds")
         if self.locate_max_size is not None and self.locate_max_size < 64:
             raise InputError(f"locate_max_size must be ≥ 64 or None, got {self.locate_max_size}",
                              field="register.locate_max_size")
@@ -416,8 +421,9 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                     say(f"  {name} is not in the SfM model: automatic viewpoint search against the scan (can take "
                         "minutes; set search_unplaced = false to skip such photos)")
                     intr = moved.intrinsics.get(name) if moved is not None else None
+                    lcfg = dataclasses.replace(_locate_config(cfg), search_max_seconds=cfg.search_max_seconds)
                     res = locate_photo(img, sc, intrinsics=intr, mesh=mesh(), search=True,
-                                       station=sc.station is not None, config=_locate_config(cfg))
+                                       station=sc.station is not None, config=lcfg)
             except RegistrationError as e:
                 rep[name] = {"ok": False, "reason": str(e)}
                 write_json_atomic(done, {"report": rep[name], "located": None})
@@ -502,8 +508,14 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         written = {}
         # where the exports point at the photos: relative to their final folder, cameras/<fmt>/
         photos_rel = os.path.relpath(project.root / "photos", project.cameras_dir / "nerfstudio")
+        sparse = None
+        if {"colmap", "colmap-bin"} & set(cfg.formats):
+            sparse = _control_points_for_export(names, cams, control, project.root / "photos")
+            say(f"cameras/colmap: {len(sparse[0])} scan control points with their tracks as points3D")
         for fmt in cfg.formats:
             opts = {"image_dir": photos_rel} if fmt == "nerfstudio" else {}
+            if fmt in ("colmap", "colmap-bin") and sparse is not None:
+                opts = {"points3d": (sparse[0], sparse[1]), "observations": sparse[2]}
             try:
                 if fmt in ("pmvs", "bundler"):
                     paths = _export_resampled(tmp / "cameras" / fmt, fmt, cams, names, project.root / "photos", say)
@@ -616,6 +628,43 @@ def _per_image(final_cams, control, control_json, adjust_summary, direct_records
                                                  "change_deg", "change_m", "time_s")}
         out[n] = d
     return out
+
+
+def _control_points_for_export(names: list, cams: list, control: dict, photos: Path, max_px: float = 3.0):
+    """The scan control points as a sparse model: (xyz (N, 3), rgb (N, 3) uint8, per camera (point index,
+    uv)). A scan point seen in several photos is one point with a track (the same scan coordinates); an
+    observation more than ``max_px`` from its projection by the final camera is left out; colours are the
+    mean of the photos' pixels at the observations."""
+    import cv2
+
+    per, all_xyz = [], []
+    for n, c in zip(names, cams):
+        uv, X = control.get(n, (np.zeros((0, 2)), np.zeros((0, 3))))
+        uv, X = np.asarray(uv, np.float64).reshape(-1, 2), np.asarray(X, np.float64).reshape(-1, 3)
+        ok = np.linalg.norm(c.project(X) - uv, axis=1) <= max_px if len(X) else np.zeros(0, bool)
+        per.append((uv[ok], X[ok]))
+        all_xyz.append(X[ok])
+    xyz_all = np.concatenate(all_xyz) if all_xyz else np.zeros((0, 3))
+    xyz, inv = np.unique(xyz_all, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    col_sum, col_n = np.zeros((len(xyz), 3)), np.zeros(len(xyz))
+    obs, start = [], 0
+    for n, (uv, X) in zip(names, per):
+        pid = inv[start:start + len(X)]
+        start += len(X)
+        obs.append((pid, uv))
+        if not len(pid):
+            continue
+        img = cv2.imread(str(photos / n), cv2.IMREAD_COLOR)
+        if img is None:
+            continue
+        h, w = img.shape[:2]
+        px = np.clip(np.rint(uv).astype(np.int64), 0, [w - 1, h - 1])
+        np.add.at(col_sum, pid, img[px[:, 1], px[:, 0], ::-1].astype(np.float64))
+        np.add.at(col_n, pid, 1.0)
+    rgb = np.clip(np.rint(col_sum / np.maximum(col_n, 1)[:, None]), 0, 255).astype(np.uint8)
+    rgb[col_n == 0] = 128
+    return xyz, rgb, obs
 
 
 def _export_resampled(folder: Path, fmt: str, cams: list, names: list, photos: Path, say) -> list[Path]:
