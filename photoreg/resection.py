@@ -957,7 +957,15 @@ def read_control_points(path) -> tuple[np.ndarray, np.ndarray]:
     # (line number in the file, row), blank and # comment lines left out
     lines = [(i, ln) for i, ln in enumerate(text.splitlines(), start=1)
              if ln.strip() and not ln.lstrip().startswith("#")]
-    rows = [(i, r) for (i, _), r in zip(lines, csv.reader(ln for _, ln in lines))]
+    delim = ","
+    if lines:
+        try:
+            delim = csv.Sniffer().sniff(lines[0][1], delimiters=",;\t ").delimiter
+        except csv.Error:
+            pass
+    rows = [(i, r) for (i, _), r in zip(lines, csv.reader((ln for _, ln in lines), delimiter=delim))]
+    if delim != ",":  # semicolon / tab files (European locales) may use decimal commas
+        rows = [(i, [v.replace(",", ".") for v in r]) for i, r in rows]
     if not rows:
         raise InputError("no control points (expected CSV columns u,v,X,Y,Z)", path=path)
     cols = [0, 1, 2, 3, 4]

@@ -426,6 +426,12 @@ def test_manual_points_outside_image_vertex_and_duplicates(tmp_path):
     p.write_text("name,u,v\nA,1,2\n")
     with pytest.raises(InputError, match="no wall point"):
         read_control_points(p)
+    # semicolons with decimal commas (European spreadsheets); a point off the mesh names the file
+    p.write_text("name;x;y;z;u;v\nA;0,5;0;0,5;50,5;50\nB;1,0;-0,5;1,0;100;250\n")
+    pts, _ = read_control_points(p)
+    assert pts[0].xyz == (0.5, 0.0, 0.5) and pts[0].mosaic == (50.5, 50.0)
+    with pytest.raises(InputError, match="cp.csv.*from the wall mesh"):
+        resolve_control_points(pts, frame, mos, mesh=mesh)
     j = tmp_path / "cp.json"
     j.write_text(json.dumps({"plane": ["v0", "v1", "v2"], "points": [{"vertex": 1, "mosaic": [3, 4]}]}))
     pts, plane = read_control_points(j)

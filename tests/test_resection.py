@@ -437,3 +437,16 @@ def test_overlay_draws_residuals_where_the_points_are():
     assert np.mean(near) > 0.95 and drawn.mean() < 0.2
     e = reprojection_errors(gt, uv, X)
     assert np.median(e) < 2.0
+
+
+def test_control_point_csv_with_semicolons_and_decimal_commas(tmp_path):
+    """As spreadsheets in European locales write them; comma files keep their meaning."""
+    from photoreg.resection import read_control_points
+
+    p = tmp_path / "cp.csv"
+    p.write_text("u;v;X;Y;Z\n10,5;20,25;1,5;2,0;3,25\n11;21;1;2;3\n")
+    uv, xyz = read_control_points(p)
+    assert np.allclose(uv, [[10.5, 20.25], [11, 21]]) and np.allclose(xyz, [[1.5, 2.0, 3.25], [1, 2, 3]])
+    p.write_text("name,u,v,X,Y,Z\nA,10.5,20.25,1.5,2,3.25\n")
+    uv, xyz = read_control_points(p)
+    assert np.allclose(uv, [[10.5, 20.25]]) and np.allclose(xyz, [[1.5, 2, 3.25]])

@@ -62,6 +62,7 @@ adds control points by hand where the automatic ones are sparse (boundaries).
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import logging
 import math
@@ -460,6 +461,7 @@ class ManualPoint:
     vertex: int | None = None
     check: bool = False
     row: int = 0
+    source: str | None = None  # the file it was read from (named in errors)
 
 
 def _float(v, where, path):
@@ -577,9 +579,12 @@ def read_control_points(path) -> tuple[list[ManualPoint], list | None]:
         alias = {"mosaic_x": "u", "mosaic_y": "v", "px": "u", "py": "v", "vertex_id": "vertex", "id": "name"}
         rd.fieldnames = [alias.get(f, f) for f in rd.fieldnames]
         entries = [{k: (v.strip() if isinstance(v, str) else v) for k, v in r.items() if k} for r in rd]
+        if dialect.delimiter != ",":  # semicolon / tab files (European locales) may use decimal commas
+            entries = [{k: (v.replace(",", ".") if isinstance(v, str) and k != "name" else v) for k, v in e.items()}
+                       for e in entries]
     if not all(isinstance(e, dict) for e in entries):
         raise InputError("every control point must be an object / a CSV row", path=path)
-    pts = [_parse_entry(e, i, path) for i, e in enumerate(entries)]
+    pts = [dataclasses.replace(_parse_entry(e, i, path), source=str(path)) for i, e in enumerate(entries)]
     if plane is not None:
         plane = parse_plane_points(plane)
     return pts, plane
@@ -601,6 +606,7 @@ def resolve_control_points(points: list[ManualPoint], frame: WallFrame, mosaic: 
     mosaic's photos, points on the wall (within ``max_distance`` m of the mesh), no duplicates."""
     if not points:
         return ControlPoints.empty()
+    path = path or points[0].source
     xyz = np.stack([_resolve_point(p.vertex if p.vertex is not None else p.xyz, mesh,
                                    f"control point {p.row} ({p.name})", path) for p in points])
     uv = np.array([p.mosaic for p in points], np.float64)
