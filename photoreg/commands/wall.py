@@ -282,9 +282,12 @@ def run(args) -> int:
     cp = rep["control_points"]
     chk = rep["check_points"]
     seam = m.get("seams", {}).get("all", {})
-    print(f"mosaic {m['size'][0]}×{m['size'][1]} px from {m['photos']} photos ({m['pairs_used']} pairs, "
-          f"{m['bands']} bands), seam error median {seam.get('median', float('nan')):.2f} px, "
-          f"p90 {seam.get('p90', float('nan')):.2f} px" + (f" (loaded from {args.mosaic})" if mosaic else ""))
+    if mosaic:  # a reused mosaic: its seams were measured by the run that made it
+        print(f"mosaic {m['size'][0]}×{m['size'][1]} px loaded from {args.mosaic}")
+    else:
+        print(f"mosaic {m['size'][0]}×{m['size'][1]} px from {m['photos']} photos ({m['pairs_used']} pairs, "
+              f"{m['bands']} bands), seam error median {seam.get('median', float('nan')):.2f} px, "
+              f"p90 {seam.get('p90', float('nan')):.2f} px")
     print(f"control points: {cp['used']} used ({cp['auto']} automatic, {cp['manual']} manual), {cp['check']} check, "
           f"{cp['rejected']} rejected; hull covers {100 * cp['hull_area_fraction']:.0f} % of the wall")
     if chk.get("error_px"):
