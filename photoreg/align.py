@@ -83,7 +83,7 @@ class Sim3:
         return M
 
     def to_pycolmap(self):
-        import pycolmap
+        from ._colmap import pycolmap
 
         return pycolmap.Sim3d(self.s, pycolmap.Rotation3d(self.R), self.t)
 
@@ -426,7 +426,7 @@ def _build(problem: _Problem, cameras: dict[str, Camera], points3d: np.ndarray, 
     constant ones, while a control point is usually seen in one photo. So every observation is entered
     twice (every residual doubled: the same minimiser), control observations ``2 · control_weight`` times.
     """
-    import pycolmap
+    from ._colmap import pycolmap
 
     rep_s, rep_c = 2, 2 * int(control_weight)
     rec = pycolmap.Reconstruction()
@@ -510,7 +510,7 @@ def adjust(model: SfMModel, control: dict[str, tuple], *, refine_intrinsics: boo
     RMSE before/after for control and SfM observations, pose changes, intrinsics before/after and the
     solver summary.
     """
-    import pycolmap
+    from ._colmap import pycolmap
 
     t_start = time.perf_counter()
     if loss not in _LOSSES:

@@ -396,7 +396,7 @@ def _ransac_homography(q, uv, thr, cfg: ResectionConfig, rng) -> tuple[np.ndarra
 
 # =============================================================================== calibrated solvers
 def _pycolmap_camera(camera: Camera):
-    import pycolmap
+    from ._colmap import pycolmap
 
     k1, k2, p1, p2, k3 = camera.dist
     cx, cy = camera.cx + 0.5, camera.cy + 0.5  # COLMAP pixel centres are at +0.5
@@ -408,7 +408,7 @@ def _pycolmap_camera(camera: Camera):
 
 
 def _solve_p3p(uv, X, camera: Camera, thr, cfg: ResectionConfig, seed: int):
-    import pycolmap
+    from ._colmap import pycolmap
 
     eo = pycolmap.AbsolutePoseEstimationOptions()
     eo.ransac.max_error = float(thr)

@@ -223,7 +223,7 @@ class SfMModel:
     def copy(self) -> SfMModel:
         rec = self.reconstruction
         if rec is not None:
-            import pycolmap
+            from ._colmap import pycolmap
 
             rec = pycolmap.Reconstruction(rec)
         return dataclasses.replace(
@@ -279,7 +279,7 @@ def camera_from_colmap(cam, name: str = "") -> Camera:
 @contextlib.contextmanager
 def _colmap_log_level():
     """COLMAP's own (glog) messages only at warning level and above unless this logger is at DEBUG."""
-    import pycolmap
+    from ._colmap import pycolmap
 
     lg = getattr(pycolmap, "logging", None)
     if lg is None or log.isEnabledFor(logging.DEBUG):
@@ -385,7 +385,7 @@ def _prepare_images(paths: list[Path], image_dir: Path, max_size: int | None, jp
 
 def _exif_prior(photo: _Photo, model: str) -> Camera | None:
     """Full-resolution intrinsics prior from the original file's EXIF (None without a focal length)."""
-    import pycolmap
+    from ._colmap import pycolmap
 
     opts = pycolmap.ImageReaderOptions()
     opts.camera_model = model
@@ -613,7 +613,7 @@ def run_sfm(image_paths: Sequence, work_dir, *, config: SfMConfig | None = None,
 
 def _run_sfm(image_paths: Sequence, work_dir, *, config: SfMConfig | None, known_cameras, positions,
              progress: ProgressFn | None) -> SfMModel:
-    import pycolmap
+    from ._colmap import pycolmap
 
     cfg = config or SfMConfig()
     t_start = time.perf_counter()
@@ -875,7 +875,7 @@ def _model_from_reconstruction(rec, photos: dict[str, _Photo], db_path: Path, im
         for m in members:
             model_of_group[cams_db[m]] = model_name
     intrinsics = {}
-    import pycolmap
+    from ._colmap import pycolmap
 
     with pycolmap.Database.open(db_path) as db:
         for nm, cid in cams_db.items():
@@ -904,7 +904,7 @@ def _model_from_reconstruction(rec, photos: dict[str, _Photo], db_path: Path, im
 
 
 def _match_diagnostics(db_path: Path, min_inliers: int) -> dict:
-    import pycolmap
+    from ._colmap import pycolmap
 
     with pycolmap.Database.open(db_path) as db:
         id_name = {im.image_id: im.name for im in db.read_all_images()}
@@ -959,7 +959,7 @@ def register_remaining(model: SfMModel, *, known_cameras: dict[str, Camera] | No
     gets registered joins the tracks of its inlier points. Returns a new model and a report
     ``{name: {"registered": bool, "reason"/"inliers"/"rmse_px": ...}}``.
     """
-    import pycolmap
+    from ._colmap import pycolmap
 
     out = model.copy()
     report: dict[str, dict] = {}
@@ -1080,7 +1080,7 @@ def _resect_photoreg(pts2d, pts3d, intr, max_error_px, refine_intrinsics):
 
 
 def _resect_pycolmap(pts2d, pts3d, intr, max_error_px, refine_intrinsics):
-    import pycolmap
+    from ._colmap import pycolmap
 
     model = colmap_model_for(intr)
     pc = camera_to_colmap(intr, model)

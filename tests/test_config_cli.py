@@ -226,3 +226,10 @@ def test_wall_check_fraction_outside_0_1_is_refused():
         with pytest.raises(InputError, match="check_fraction"):
             WallConfig(check_fraction=bad)
     assert WallConfig(check_fraction=0.0).check_fraction == 0.0
+
+
+def test_a_killed_run_prints_no_glog_stack_dump():
+    """pycolmap's import installs glog's signal handler: ``timeout`` / ``kill`` printed dozens of lines."""
+    code = "from photoreg._colmap import pycolmap; import os, signal; os.kill(os.getpid(), signal.SIGTERM)"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == -15 and "stack trace" not in r.stderr and "Aborted" not in r.stderr, r.stderr[:500]

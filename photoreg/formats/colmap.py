@@ -551,7 +551,7 @@ def _read_images_bin(path: Path) -> dict:
 # ------------------------------------------------------------------------------------------- pycolmap
 def rigid3d_from_pose(R, t):
     """``pycolmap.Rigid3d`` (cam_from_world) from a world→camera ``R``, ``t``."""
-    import pycolmap
+    from .._colmap import pycolmap
 
     return pycolmap.Rigid3d(np.hstack([np.asarray(R, dtype=np.float64).reshape(3, 3),
                                        np.asarray(t, dtype=np.float64).reshape(3, 1)]))
@@ -565,7 +565,7 @@ def pose_from_rigid3d(rigid) -> tuple[np.ndarray, np.ndarray]:
 
 def camera_to_pycolmap(camera: Camera, camera_id: int = 1, model: str | None = None):
     """``pycolmap.Camera`` with ``camera``'s intrinsics (COLMAP pixel convention)."""
-    import pycolmap
+    from .._colmap import pycolmap
 
     m, params = colmap_params(camera, model)
     return pycolmap.Camera(model=m, width=camera.width, height=camera.height, params=params, camera_id=camera_id)
@@ -590,7 +590,7 @@ def reconstruction_from_cameras(cameras: Sequence[Camera], *, points3d=None, col
 
     Image ids are 1, 2, … in the order of ``cameras``; camera ids 1, 2, … per distinct intrinsics.
     """
-    import pycolmap
+    from .._colmap import pycolmap
 
     cameras = list(cameras)
     names = resolve_names(cameras, image_names)

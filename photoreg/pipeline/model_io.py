@@ -65,7 +65,7 @@ def load_model(folder: Path):
     kp = {k: (arr[f"kp_{k}"][0], arr[f"kp_{k}"][1]) for k in meta.get("kp_names", []) if f"kp_{k}" in arr}
     rec = None
     if (folder / "colmap").is_dir():
-        import pycolmap
+        from .._colmap import pycolmap
 
         rec = pycolmap.Reconstruction(str(folder / "colmap"))
     return SfMModel(reconstruction=rec,
