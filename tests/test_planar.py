@@ -209,6 +209,13 @@ def test_manual_points_fill_sparse_areas_via_cli(wall_run, tmp_path):
                  "--out", str(out2), "--no-loo", "--no-glb"]) == 0
     rep = json.loads((out2 / "report.json").read_text())
     assert rep["control_points"]["manual"] == len(pick)
+    # automatic points next to a manual one are "superseded", not reported as outliers ("rejected")
+    import csv
+
+    rows = list(csv.DictReader((out2 / "control_points.csv").read_text().splitlines()))
+    sup = [r for r in rows if r["status"] == "superseded"]
+    assert len(sup) == rep["control_points"]["superseded"] == len(rep["merge"]["superseded"]) > 0
+    assert all(r["source"] == "auto" for r in sup)
     v2 = np.loadtxt(out2 / "vertices.csv", delimiter=",", skiprows=1)
     assert (v2[:, 4] > 0).sum() < 0.75 * sparse.sum()
     e1 = np.linalg.norm(v[:, 1:3] - truth, axis=1)[cand]

@@ -157,9 +157,12 @@ def _cp_csv(res) -> str:
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(["name", "source", "status", "x", "y", "z", "s", "t", "u", "v", "score"])
+    superseded = set(res.report.get("merge", {}).get("superseded", []))
     for status, cps in (("used", res.control_points), ("rejected", res.rejected)):
         for r in cps.to_rows():
             st = "check" if (status == "used" and r["check"]) else status
+            if status == "rejected" and r["name"] in superseded:
+                st = "superseded"  # an automatic point next to a manual one, which replaces it
             w.writerow([r["name"], r["source"], st] + [f"{r[k]:.6f}" for k in ("x", "y", "z", "s", "t")]
                        + [f"{r['u']:.3f}", f"{r['v']:.3f}", f"{r['score']:.3f}"])
     return buf.getvalue()
@@ -288,8 +291,9 @@ def run(args) -> int:
         print(f"mosaic {m['size'][0]}×{m['size'][1]} px from {m['photos']} photos ({m['pairs_used']} pairs, "
               f"{m['bands']} bands), seam error median {seam.get('median', float('nan')):.2f} px, "
               f"p90 {seam.get('p90', float('nan')):.2f} px")
+    sup = f", {cp['superseded']} automatic replaced by manual ones" if cp.get("superseded") else ""
     print(f"control points: {cp['used']} used ({cp['auto']} automatic, {cp['manual']} manual), {cp['check']} check, "
-          f"{cp['rejected']} rejected; hull covers {100 * cp['hull_area_fraction']:.0f} % of the wall")
+          f"{cp['rejected']} rejected{sup}; hull covers {100 * cp['hull_area_fraction']:.0f} % of the wall")
     if chk.get("error_px"):
         print(f"check points: median {chk['error_px']['median']:.2f} px / {chk['error_mm']['median']:.2f} mm, "
               f"p90 {chk['error_px']['p90']:.2f} px / {chk['error_mm']['p90']:.2f} mm ({chk['n_inside']} points)")

@@ -746,6 +746,7 @@ def merge_control_points(auto: ControlPoints, manual: ControlPoints, *, gross_th
             d, _ = cKDTree(manual.plane).query(auto.plane, k=1)
             near = d < rad
             rep["auto_near_manual_dropped"] = int(near.sum())
+            rep["superseded"] = [auto.names[i] for i in np.flatnonzero(near)]  # not outliers: a manual point is near
             auto = auto.subset(~near)
     cps = ControlPoints.concatenate([auto, manual])
     n = len(cps)
@@ -1493,7 +1494,9 @@ def process_wall(images, scan: Scan, mesh: Mesh, *, names=None, intrinsics=None,
            "merge": merge_rep, "smoothing": smooth_rep,
            "control_points": {"used": int(use.sum()), "auto": int((use & (merged.source == "auto")).sum()),
                               "manual": int((use & (merged.source == "manual")).sum()),
-                              "check": int(merged.check.sum()), "rejected": len(rejected),
+                              "check": int(merged.check.sum()),
+                              "rejected": len(rejected) - len(merge_rep.get("superseded", [])),
+                              "superseded": len(merge_rep.get("superseded", [])),
                               "not_triangulated": int(len(wm.unused)),
                               "distribution_grid_4x3": grid.tolist(),
                               "hull_area_fraction": _hull_fraction(merged.plane[use], st_v)},
