@@ -511,6 +511,22 @@ def adjust(model: SfMModel, control: dict[str, tuple], *, refine_intrinsics: boo
     solver summary.
     """
     from ._colmap import pycolmap
+    from .resection import local_origin
+
+    pts_all = [np.asarray(v[1], np.float64).reshape(-1, 3) for v in (control or {}).values()
+               if isinstance(v, (tuple, list)) and len(v) == 2]
+    o = local_origin(np.concatenate(pts_all + [model.points3d.reshape(-1, 3)]))
+    if o is not None:  # georeferenced: adjust in a local frame (see photoreg.resection.local_origin)
+        shift = Sim3(1.0, np.eye(3), -o)
+        local, rep = adjust(transform_model(model, shift), {n: (v[0], np.asarray(v[1], np.float64) - o)
+                                                            for n, v in (control or {}).items()},
+                            refine_intrinsics=refine_intrinsics, refine_principal_point=refine_principal_point,
+                            camera_model=camera_model, loss=loss, loss_scale=loss_scale,
+                            outlier_threshold=outlier_threshold, max_rounds=max_rounds, max_iterations=max_iterations,
+                            fixed_images=fixed_images, resect_missing=resect_missing, min_control=min_control,
+                            control_weight=control_weight, num_threads=num_threads, progress=progress)
+        rep["local_origin"] = o.tolist()
+        return transform_model(local, shift.inverse()), rep
 
     t_start = time.perf_counter()
     if loss not in _LOSSES:

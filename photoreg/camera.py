@@ -228,6 +228,14 @@ class Camera:
     def with_pose(self, R, t) -> Camera:
         return self.copy(R=np.asarray(R, dtype=np.float64), t=np.asarray(t, dtype=np.float64))
 
+    def shifted(self, origin) -> Camera:
+        """The same camera in the frame whose origin is ``origin`` (``X_local = X − origin``): t + R·origin.
+
+        Georeferenced work: solvers run on local coordinates (``shifted(o)``) and their result goes back
+        with ``shifted(−o)``; float64 keeps both exact to ~1e-9 m at 10⁷ m."""
+        o = np.asarray(origin, dtype=np.float64).reshape(3)
+        return self.copy(t=self.t + self.R @ o)
+
     def with_center(self, R, C) -> Camera:
         R = np.asarray(R, dtype=np.float64)
         return self.copy(R=R, t=-R @ np.asarray(C, dtype=np.float64))

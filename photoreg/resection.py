@@ -41,6 +41,7 @@ optimization"), plus what it left out (lens distortion, planar scenes, uncertain
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -674,6 +675,23 @@ class _Problem:
         self.x0, self.names, self.unpack, self.resid, self.jac = x0, names, unpack, resid, jac
 
 
+def local_origin(X, limit: float = 1.0e4) -> np.ndarray | None:
+    """A rounded origin (whole metres) near points whose coordinates exceed ``limit`` m (georeferenced:
+    UTM eastings/northings ≈ 10⁵–10⁷ m), else None.
+
+    The minimal solvers, the DLT and the homography lose most of their digits on such coordinates (a
+    UTM-placed copy of the synthetic grotto: 9 of 12 seeds failed and the rest were 0.13° off), so
+    :func:`resect`, :func:`refine_camera` and :func:`photoreg.align.adjust` work on ``X − origin``."""
+    X = np.asarray(X, dtype=np.float64).reshape(-1, 3)
+    if not len(X):
+        return None
+    c = np.median(X[:: max(1, len(X) // 10000)], axis=0)
+    if not (np.isfinite(c).all() and np.abs(c).max() > limit):
+        return None
+    # only the large coordinates move: X − o is then exact (Sterbenz) and (X − o) + o gives X back bit for bit
+    return np.where(np.abs(c) > limit, np.round(c), 0.0)
+
+
 def refine_camera(camera: Camera, pts2d, pts3d, *, refine_focal: bool = True, refine_pp: bool = False,
                   refine_dist=("k1", "k2"), loss: str = "soft_l1", f_scale: float = 1.0, max_nfev: int = 200,
                   refine_aspect: bool = False, covariance: bool = True,
@@ -693,6 +711,12 @@ def refine_camera(camera: Camera, pts2d, pts3d, *, refine_focal: bool = True, re
     from scipy.optimize import least_squares
 
     uv, X = _check_points(pts2d, pts3d)
+    o = local_origin(X)
+    if o is not None:  # georeferenced points: solve in a local frame (see local_origin)
+        cam, info = refine_camera(camera.shifted(o), uv, X - o, refine_focal=refine_focal, refine_pp=refine_pp,
+                                  refine_dist=refine_dist, loss=loss, f_scale=f_scale, max_nfev=max_nfev,
+                                  refine_aspect=refine_aspect, covariance=covariance, tr_solver=tr_solver)
+        return cam.shifted(-o), info
     refine_dist = tuple(refine_dist)
     refine_aspect = refine_aspect and refine_focal
     n_par = 6 + int(refine_focal) + int(refine_aspect) + 2 * int(refine_pp) + len(refine_dist)
@@ -776,6 +800,10 @@ def resect(pts2d, pts3d, image_size, *, camera: Camera | None = None, config: Re
     t_start = time.perf_counter()
     cfg = config or ResectionConfig()
     uv, X = _check_points(pts2d, pts3d)
+    o = local_origin(X)
+    if o is not None:  # georeferenced points: every solver runs in a local frame (see local_origin)
+        r = resect(uv, X - o, image_size, camera=camera, config=config, rng=rng)
+        return dataclasses.replace(r, camera=r.camera.shifted(-o), points3d=X)
     width, height = (int(v) for v in image_size)
     if camera is not None and (camera.width, camera.height) != (width, height):
         raise InputError(f"camera is {camera.width}×{camera.height} but image_size is {width}×{height}; "

@@ -154,6 +154,28 @@ def test_calibrated_solvers_agree_and_refine_an_approximate_camera():
         resect(uv, X, gt.size, config=ResectionConfig(method="p3p"))
 
 
+GEO = np.array([512345.0, 5412345.0, 312.0])  # UTM-like coordinates
+
+
+def test_every_solver_is_as_accurate_on_georeferenced_points():
+    """The same correspondences with the points at UTM coordinates (the camera moved with them): every solver
+    and the refinement give the same camera. (These clean synthetic sets pass without the local frame too;
+    the failure it fixes needs real match sets: the next test.)"""
+    gt, uv, X, _ = BENCH.synthetic_case(2)
+    approx = gt.copy(fx=gt.fx * 1.03, fy=gt.fy * 1.03, dist=np.zeros(5))
+    gt_geo = gt.shifted(-GEO)
+    for method in ("p3p", "usac", "dlt"):
+        r = resect(uv, X + GEO, gt.size, camera=approx, config=ResectionConfig(method=method))
+        dr, dc = r.camera.pose_error(gt_geo)
+        assert dr < 0.05 and dc < 1e-3 * _scene_depth(gt, X), method
+        assert np.allclose(r.points3d, X + GEO)
+        assert np.abs(reprojection_errors(r.camera, uv, X + GEO)[r.inliers]).max() < 10, method
+    r = resect(uv, X + GEO, gt.size)  # uncalibrated: the DLT's focal length
+    assert r.camera.pose_error(gt_geo)[0] < 0.05 and abs(r.camera.fx / gt.fx - 1) < 2e-3
+    cam, _ = refine_camera(approx.with_pose(gt.R, gt.t).shifted(-GEO), uv[r.inliers], (X + GEO)[r.inliers])
+    assert cam.pose_error(gt_geo)[0] < 0.05 and abs(cam.fx / gt.fx - 1) < 2e-3
+
+
 # ------------------------------------------------------------------------------------------ planar
 def _wall(eye, target, n=600, outliers=0.3, relief=0.0, seed=1, f=1400.0):
     rng = np.random.default_rng(seed)
@@ -364,6 +386,25 @@ def test_locate_photo_without_a_pose_by_search(grotto):
     assert dr < 0.05 and dc < 0.005  # measured 0.018°, 1.0 mm, RMSE 0.37 px
     assert r.rmse_px < 0.5 and r.n_inliers > 500 and r.n_inliers > 0.95 * len(r.inliers)
     assert r.report["locate"]["converged"]
+
+
+def test_locate_photo_from_the_station_of_a_georeferenced_scan(grotto):
+    """The grotto moved to UTM coordinates: the photo is located from the station panorama as well as in the
+    local frame. Without the local frame of resect / refine_camera the refinement of the first match set
+    diverged here ("after refinement only 11 of 172 correspondences are within 4 px"), and 9 of 12 seeds of
+    the UTM-placed demo failed."""
+    import dataclasses
+
+    i = 4
+    st = grotto.scan.station.copy()
+    st[:3, 3] += GEO
+    scan = dataclasses.replace(grotto.scan, xyz=grotto.scan.xyz + GEO, station=st)
+    gt = grotto.cameras[i]
+    intr = gt.copy(R=np.eye(3), t=np.zeros(3))
+    r = locate_photo(grotto.photos[i], scan, intrinsics=intr, station=True,
+                     config=LocateConfig(resection=CALIBRATED.resection))
+    dr, dc = r.camera.pose_error(gt.shifted(-GEO))
+    assert dr < 0.05 and dc < 0.005 and r.rmse_px < 0.6, (dr, dc, r.rmse_px)
 
 
 def test_viewpoint_search_stops_at_its_time_limit(grotto):

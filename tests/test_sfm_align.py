@@ -362,6 +362,28 @@ def test_adjust_with_fixed_control_recovers_cameras(ba_case):
     assert np.median(np.concatenate(list(errs.values()))) < 0.5
 
 
+def test_adjust_of_a_georeferenced_model_is_as_accurate(ba_case):
+    """The same case at UTM coordinates: adjust works in a local frame, so the cameras come out as accurate as
+    in the local case and the control points are still the given ones, bit for bit."""
+    from photoreg.align import transform_model
+
+    model, control, gt, pert, n_bad = ba_case
+    geo = np.array([512345.0, 5412345.0, 312.0])
+    shift = Sim3(1.0, np.eye(3), geo)
+    out, rep = adjust(transform_model(model, shift), {n: (uv, X + geo) for n, (uv, X) in control.items()})
+    o = np.array(rep["local_origin"])  # the points' rounded median, the small z left alone
+    assert np.abs(o[:2] - geo[:2]).max() < 10 and o[2] == 0.0 and np.all(o == np.round(o))
+    gt_geo = {n: c.shifted(-geo) for n, c in gt.items()}
+    e = _errors(out.cameras, gt_geo, sorted(gt))
+    assert e[:, 0].max() < 0.02 and e[:, 1].max() < 0.002, e
+    assert rep["control_rmse_after"] < 0.6 and rep["control_max_shift"] == 0.0
+    rec = out.reconstruction
+    for n, ids in rep["control_point_ids"].items():
+        used = np.array([rec.point3D(int(i)).xyz for i in ids])
+        given = control[n][1] + geo
+        assert all((np.abs(given - p).sum(axis=1) == 0).any() for p in used), n
+
+
 def test_adjust_needs_control_or_fixed_images(ba_case):
     model = ba_case[0]
     with pytest.raises(InputError):
