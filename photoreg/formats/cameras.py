@@ -381,8 +381,8 @@ def read_camera_entries(path, image_size=None) -> list[tuple[set[str], dict | Ca
         from .nerfstudio import read_transforms_json
 
         return [({c.name, Path(c.name).name, Path(c.name).stem} - {""}, c) for c in read_transforms_json(path)]
-    if isinstance(data, dict) and "cameras" in data:
-        entries = data["cameras"]
+    if isinstance(data, dict) and ("cameras" in data or "views" in data):
+        entries = data.get("cameras", data.get("views"))
         if isinstance(entries, dict):
             entries = list(entries.values())
     elif isinstance(data, dict):
@@ -430,31 +430,17 @@ def read_camera_file(path, name: str | None = None, *, image=None, image_size=No
 
 
 # ------------------------------------------------------------------------------------------- posed cameras
-_POSE_KEYS = (("R",), ("t",))  # what Camera.from_dict reads
-
-
-def _our_json_entries(path: Path):
-    """The entries of our own camera JSON (``Camera.to_dict`` dicts: a list, ``{"cameras": …}`` or
-    ``{"camera": …}``), or None when the file is another JSON format."""
-    import json
-
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as e:
-        raise InputError(f"cannot parse camera JSON: {e}", path=path) from None
-    if isinstance(data, dict) and ("camera_matrix" in data or "frames" in data):
-        return None
-    return data
+_POSE_KEYS = ("R", "t")  # what Camera.from_dict reads
 
 
 def read_posed_cameras(path, *, image_dir=None) -> list[Camera]:
     """Every posed camera of a file or folder, for steps that need poses (texturing).
 
-    Accepted: our camera JSON (a list of :meth:`Camera.to_dict` entries, ``{"cameras": [...]}``); an
-    OpenMVS ``.mvs`` scene; any format of :func:`read_cameras` (COLMAP text/binary folders, Metashape
-    XML, Bundler — image sizes from ``image_dir`` —, PMVS ``txt/``, OpenCV JSON files or folders,
-    nerfstudio ``transforms.json``); and ``register``'s ``cameras/`` folder (its ``opencv/`` export,
-    else ``colmap/``). An entry of our JSON without a pose (``R``/``t``) is an error, not the identity.
+    Accepted: our camera JSON in every form :func:`read_camera_entries` takes (and OpenCV JSON /
+    ``transforms.json`` files); an OpenMVS ``.mvs`` scene; any format of :func:`read_cameras` (COLMAP
+    text/binary folders, Metashape XML, Bundler — image sizes from ``image_dir`` —, PMVS ``txt/``,
+    OpenCV JSON folders); and ``register``'s ``cameras/`` folder (its ``opencv/`` export, else
+    ``colmap/``). An entry of our JSON without a pose (``R``/``t``) is an error, not the identity.
     """
     path = Path(path)
     if not path.exists():
@@ -468,24 +454,16 @@ def read_posed_cameras(path, *, image_dir=None) -> list[Camera]:
 
         return mvs_cameras(read_mvs(path))
     if path.is_file() and path.suffix.lower() == ".json":
-        data = _our_json_entries(path)
-        if data is not None:
-            entries = data.get("cameras", data.get("views")) if isinstance(data, dict) else data
-            if isinstance(data, dict) and entries is None and isinstance(data.get("camera"), dict):
-                entries = [data["camera"]]
-            if isinstance(entries, dict):
-                entries = list(entries.values())
-            if not isinstance(entries, list) or not entries or not all(isinstance(e, dict) for e in entries):
-                raise InputError("expected a non-empty list of cameras (Camera.to_dict entries) or "
-                                 "{'cameras': [...]}", path=path, field="cameras")
-            out = []
-            for i, e in enumerate(entries):
-                for keys in _POSE_KEYS:
-                    if not any(k in e for k in keys):
-                        raise InputError(f"camera {i} ({e.get('name', '?')!r}) has no pose: field {keys[0]!r} is "
-                                         "missing (texturing needs posed cameras)", path=path, field=keys[0])
-                out.append(Camera.from_dict(e, source=path))
-            return out
+        out = []
+        for i, (_, e) in enumerate(read_camera_entries(path)):
+            if isinstance(e, dict):
+                missing = [k for k in _POSE_KEYS if k not in e]
+                if missing:
+                    raise InputError(f"camera {i} ({e.get('name', '?')!r}) has no pose: field {missing[0]!r} is "
+                                     "missing (texturing needs posed cameras)", path=path, field=missing[0])
+                e = Camera.from_dict(e, source=path)
+            out.append(e)
+        return out
     opts = {}
     if detect_camera_format(path) == "bundler" and image_dir is not None:
         opts["image_dir"] = image_dir

@@ -148,10 +148,7 @@ def load_config(project: Project) -> RegisterConfig:
 
             raise ConfigError(f"must be a table, got {data[t]!r}", path=project.config_path, field=t)
     reg = dict(data.get("register", {}))
-    if "sfm" in data:
-        from ..sfm import SfMConfig
-
-        from_dict(SfMConfig, data["sfm"], source=project.config_path, prefix="sfm")
+    if "sfm" in data:  # checked by RegisterConfig (errors name the file through from_dict)
         reg["sfm"] = data["sfm"]
     return from_dict(RegisterConfig, reg, source=project.config_path, prefix="register")
 
