@@ -5,9 +5,9 @@ Makes a copy of a demo project (``photoreg demo DIR`` output: ``scan/``, ``mesh/
 easting / northing), runs ``register`` on it and prints the errors of each exported camera format
 against the moved ground truth.
 
-    .venv/bin/python tools/georeferenced_demo.py demo /tmp/demo_utm
+    .venv/bin/python tools/eval_georeferenced.py demo /tmp/demo_utm
 
-Last line: ``georeferenced_demo: <n>/<total> registered, median rotation <r>° centre <c> mm``.
+Last line: ``eval_georeferenced: <n>/<total> registered, median rotation <r>° centre <c> mm``.
 """
 
 from __future__ import annotations
@@ -72,7 +72,7 @@ def main(argv=None) -> int:
         print(f"{fmt:11s} {ev['registered']}/{ev['total']}: median rotation {m['rotation_deg']:.4f}°, centre "
               f"{m['centre_m'] * 1000:.2f} mm")
     m = ev["median"] or {"rotation_deg": float("nan"), "centre_m": float("nan")}
-    print(f"georeferenced_demo: {ev['registered']}/{ev['total']} registered, median rotation {m['rotation_deg']:.4f}° "
+    print(f"eval_georeferenced: {ev['registered']}/{ev['total']} registered, median rotation {m['rotation_deg']:.4f}° "
           f"centre {m['centre_m'] * 1000:.2f} mm")
     return 0 if ev["registered"] else 3
 
