@@ -9,7 +9,6 @@ import numpy as np
 from .errors import InputError
 
 MESH_SUFFIXES = {".obj"}
-_COLMAP_NAMES = {"cameras.txt", "images.txt", "points3d.txt", "cameras.bin", "images.bin", "points3d.bin"}
 SCAN_SUFFIXES = {".e57", ".ptx", ".las", ".laz", ".pts", ".xyz"}
 
 
@@ -31,8 +30,7 @@ def describe(path) -> dict:
     suf = path.suffix.lower()
     from .formats.cameras import is_kitti_calib, read_camera_entries
 
-    if path.is_dir() or suf in (".out", ".xml", ".mvs", ".bin") and _is_camera_file(path) or \
-            path.name.lower() in _COLMAP_NAMES or _head(path).startswith(b"# Bundle file"):
+    if path.is_dir() or suf == ".mvs" or (suf not in (".json", ".camera") and _camera_format(path)):
         return _describe_camera_model(path)
     if suf == ".glb":
         return _describe_glb(path)
@@ -75,22 +73,15 @@ def _describe_cameras(cams, count=None) -> dict:
     return out
 
 
-def _head(path: Path, n: int = 64) -> bytes:
+def _camera_format(path: Path) -> str | None:
+    """The camera format of a file (Bundler, COLMAP, Metashape, PMVS, OpenCV YAML/XML ...), None for scans
+    and meshes (:func:`photoreg.formats.cameras.detect_camera_format` refuses them)."""
+    from .formats.cameras import detect_camera_format
+
     try:
-        with open(path, "rb") as f:
-            return f.read(n)
-    except OSError as e:
-        raise InputError(f"cannot read file: {e.strerror or e}", path=path) from None
-
-
-def _is_camera_file(path: Path) -> bool:
-    """``.out`` / ``.xml`` / ``.mvs`` camera files; a ``.bin`` only under COLMAP's names (else KITTI points)."""
-    suf = path.suffix.lower()
-    if suf == ".bin":
-        return path.name.lower() in _COLMAP_NAMES
-    if suf == ".xml":
-        return b"<document" in _head(path, 4096) or b"<chunk" in _head(path, 4096)
-    return True
+        return detect_camera_format(path)
+    except InputError:
+        return None
 
 
 def _describe_camera_model(path: Path) -> dict:

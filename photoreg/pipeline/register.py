@@ -505,19 +505,26 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         written = {}
         # where the exports point at the photos: relative to their final folder, cameras/<fmt>/
         photos_rel = os.path.relpath(project.root / "photos", project.cameras_dir / "nerfstudio")
-        sparse = None
-        if {"colmap", "colmap-bin"} & set(cfg.formats):
-            sparse = _control_points_for_export(names, cams, control, project.root / "photos")
+        # one pass over the photos (each read once): colours of the COLMAP points, resampled PMVS / Bundler images
+        fmts = list(cfg.formats)
+        sparse = _control_points_for_export(names, cams, control) if {"colmap", "colmap-bin"} & set(fmts) else None
+        targets = {f: t for f in ("pmvs", "bundler") if f in fmts and (t := _resampled_cameras(f, cams)) is not None}
+        resampled = _photo_pass(tmp / "cameras", names, cams, sparse, targets, project.root / "photos", say)
+        if sparse is not None:
             say(f"cameras/colmap: {len(sparse[0])} scan control points with their tracks as points3D")
-        for fmt in cfg.formats:
+        for fmt in fmts:
             opts = {"image_dir": photos_rel} if fmt == "nerfstudio" else {}
             if fmt in ("colmap", "colmap-bin") and sparse is not None:
                 opts = {"points3d": (sparse[0], sparse[1]), "observations": sparse[2]}
             try:
-                if fmt in ("pmvs", "bundler"):
-                    paths = _export_resampled(tmp / "cameras" / fmt, fmt, cams, names, project.root / "photos", say)
+                if fmt == "pmvs":
+                    paths = write_cameras(tmp / "cameras" / fmt, cams, fmt, image_names=names, undistort=True)
+                elif fmt == "bundler" and fmt in targets:  # the resampled photos, in their centred cameras
+                    paths = write_cameras(tmp / "cameras" / fmt, targets[fmt], fmt,
+                                          image_names=[f"undistorted/{n}" for n in names])
                 else:
                     paths = write_cameras(tmp / "cameras" / fmt, cams, fmt, image_names=names, **opts)
+                paths = list(paths) + resampled.get(fmt, [])
                 written[fmt] = [str(Path(p).relative_to(tmp)) for p in paths]
             except PhotoregError as e:  # a format that cannot hold these cameras
                 written[fmt] = f"not written: {e}"
@@ -627,13 +634,11 @@ def _per_image(final_cams, control, control_json, adjust_summary, direct_records
     return out
 
 
-def _control_points_for_export(names: list, cams: list, control: dict, photos: Path, max_px: float = 3.0):
-    """The scan control points as a sparse model: (xyz (N, 3), rgb (N, 3) uint8, per camera (point index,
-    uv)). A scan point seen in several photos is one point with a track (the same scan coordinates); an
-    observation more than ``max_px`` from its projection by the final camera is left out; colours are the
-    mean of the photos' pixels at the observations."""
-    import cv2
-
+def _control_points_for_export(names: list, cams: list, control: dict, max_px: float = 3.0):
+    """The scan control points as a sparse model: (xyz (N, 3), rgb (N, 3) uint8 to be filled by
+    :func:`_photo_pass`, per camera (point index, uv)). A scan point seen in several photos is one point
+    with a track (the same scan coordinates); an observation more than ``max_px`` from its projection by
+    the final camera is left out."""
     per, all_xyz = [], []
     for n, c in zip(names, cams):
         uv, X = control.get(n, (np.zeros((0, 2)), np.zeros((0, 3))))
@@ -644,76 +649,81 @@ def _control_points_for_export(names: list, cams: list, control: dict, photos: P
     xyz_all = np.concatenate(all_xyz) if all_xyz else np.zeros((0, 3))
     xyz, inv = np.unique(xyz_all, axis=0, return_inverse=True)
     inv = inv.reshape(-1)
-    col_sum, col_n = np.zeros((len(xyz), 3)), np.zeros(len(xyz))
     obs, start = [], 0
-    for n, (uv, X) in zip(names, per):
-        pid = inv[start:start + len(X)]
+    for uv, X in per:
+        obs.append((inv[start:start + len(X)], uv))
         start += len(X)
-        obs.append((pid, uv))
-        if not len(pid):
-            continue
-        img = cv2.imread(str(photos / n), cv2.IMREAD_COLOR)
-        if img is None:
-            continue
-        h, w = img.shape[:2]
-        px = np.clip(np.rint(uv).astype(np.int64), 0, [w - 1, h - 1])
-        np.add.at(col_sum, pid, img[px[:, 1], px[:, 0], ::-1].astype(np.float64))
-        np.add.at(col_n, pid, 1.0)
-    rgb = np.clip(np.rint(col_sum / np.maximum(col_n, 1)[:, None]), 0, 255).astype(np.uint8)
-    rgb[col_n == 0] = 128
-    return xyz, rgb, obs
+    return xyz, np.full((len(xyz), 3), 128, np.uint8), obs
 
 
-def _export_resampled(folder: Path, fmt: str, cams: list, names: list, photos: Path, say) -> list[Path]:
-    """PMVS and Bundler files with the photos resampled into cameras those formats can hold.
+def _resampled_cameras(fmt: str, cams: list) -> list | None:
+    """The cameras PMVS and Bundler get their photos in (None: Bundler can hold the photos' own).
 
-    PMVS has no lens distortion: ``visualize/NNNNNNNN.jpg`` are the photos undistorted into the same K
-    (``txt/`` holds their P matrices), a folder PMVS2 runs on. Bundler's camera has one focal length, a
-    centred principal point and radial k1 k2 only: cameras with more get ``undistorted/<name>`` in a
-    distortion-free camera with f = (fx + fy) / 2 and the principal point at the image centre, and
-    ``list.txt`` names those images (when every camera fits, the photos' own names are kept and nothing
-    is resampled).
+    PMVS has no lens distortion and reads its own copies of the images: the same K without distortion
+    (``visualize/NNNNNNNN.jpg``, a folder PMVS2 runs on). Bundler's camera has one focal length, a
+    centred principal point and radial k1 k2 only: when a camera has more, every photo goes into a
+    distortion-free camera with f = (fx + fy) / 2 and the
+    principal point at the image centre (``undistorted/<name>``, which ``list.txt`` names).
     """
+    from ..formats.bundler import bundler_from_camera
+    from ..formats.pmvs import undistorted_camera
+
+    if fmt == "pmvs":
+        return [undistorted_camera(c) for c in cams]  # visualize/ always: PMVS reads its images there
+    try:
+        for c in cams:
+            bundler_from_camera(c)
+        return None
+    except InputError:
+        pass
+    out = []
+    for c in cams:
+        f = 0.5 * (c.fx + c.fy)
+        out.append(c.copy(fx=f, fy=f, cx=(c.width - 1) / 2.0, cy=(c.height - 1) / 2.0, dist=np.zeros(5)))
+    return out
+
+
+def _photo_pass(folder: Path, names: list, cams: list, sparse, targets: dict, photos: Path,
+                say) -> dict[str, list[Path]]:
+    """Read each photo once: the colours of the sparse points (filled in ``sparse[1]``, the mean of the
+    photos' pixels at their observations) and the photos (taken by ``cams``) resampled into the cameras
+    of ``targets`` ({format: cameras}).
+    Returns the image files written per format."""
     import cv2
 
     from ..formats import read_image
-    from ..formats.bundler import bundler_from_camera, write_bundler
     from ..formats.cameras import atomic_write
-    from ..formats.pmvs import undistorted_camera, write_pmvs_cameras
 
-    def save(path: Path, img) -> Path:
-        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])
-        if not ok:
-            raise InputError("cannot encode the resampled photo", path=path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        return atomic_write(path, buf.tobytes())
-
-    if fmt == "pmvs":
-        paths = write_pmvs_cameras(folder, cams, undistort=True, image_names=names)
-        say(f"cameras/pmvs: undistorting {len(cams)} photos into visualize/")
-        for i, (c, n) in enumerate(zip(cams, names)):
-            img = read_image(photos / n, "photo")
-            paths.append(save(folder / "visualize" / f"{i:08d}.jpg", c.undistort_image(img, undistorted_camera(c))))
-        return paths
-    fits = []
-    for c in cams:
-        try:
-            bundler_from_camera(c)
-            fits.append(True)
-        except InputError:
-            fits.append(False)
-    if all(fits):
-        return write_bundler(folder, cams, image_names=names)
-    out_cams, out_names, paths = [], [], []
-    say(f"cameras/bundler: {fits.count(False)} of {len(cams)} cameras do not fit Bundler's model; resampling "
-        "every photo into a centred, distortion-free camera (undistorted/)")
-    for c, n in zip(cams, names):
-        f = 0.5 * (c.fx + c.fy)
-        tgt = c.copy(fx=f, fy=f, cx=(c.width - 1) / 2.0, cy=(c.height - 1) / 2.0, dist=np.zeros(5))
-        paths.append(save(folder / "undistorted" / n, c.undistort_image(read_image(photos / n, "photo"), tgt)))
-        out_cams.append(tgt)
-        out_names.append(f"undistorted/{n}")
-    return write_bundler(folder, out_cams, image_names=out_names) + paths
+    written: dict[str, list[Path]] = {f: [] for f in targets}
+    if sparse is None and not targets:
+        return written
+    for f in targets:
+        say(f"cameras/{f}: resampling {len(names)} photos into cameras {f} can hold "
+            f"({'visualize/' if f == 'pmvs' else 'undistorted/'})")
+    col_sum = np.zeros((len(sparse[0]) if sparse is not None else 0, 3))
+    col_n = np.zeros(len(col_sum))
+    for i, n in enumerate(names):
+        if not targets and not len(sparse[2][i][0]):
+            continue
+        img = read_image(photos / n, "photo", cv2.IMREAD_COLOR)
+        if sparse is not None and len(sparse[2][i][0]):
+            pid, uv = sparse[2][i]
+            h, w = img.shape[:2]
+            px = np.clip(np.rint(uv).astype(np.int64), 0, [w - 1, h - 1])
+            np.add.at(col_sum, pid, img[px[:, 1], px[:, 0], ::-1].astype(np.float64))
+            np.add.at(col_n, pid, 1.0)
+        for f, tcams in targets.items():
+            sub = f"visualize/{i:08d}.jpg" if f == "pmvs" else f"undistorted/{n}"
+            path = folder / f / sub
+            ok, buf = cv2.imencode(".jpg", cams[i].undistort_image(img, tcams[i]), [cv2.IMWRITE_JPEG_QUALITY, 95])
+            if not ok:
+                raise InputError("cannot encode the resampled photo", path=path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            written[f].append(atomic_write(path, buf.tobytes()))
+    if sparse is not None and len(col_n):
+        rgb = np.clip(np.rint(col_sum / np.maximum(col_n, 1)[:, None]), 0, 255).astype(np.uint8)
+        sparse[1][:] = np.where((col_n > 0)[:, None], rgb, 128)
+    return written
 
 
 def _publish(project: Project, src: Path, dst: Path) -> None:
