@@ -1011,8 +1011,9 @@ def render_pinhole(scan, camera: Camera, *, attribute="intensity", normalize="pe
     if mesh is not None:
         # splat samples that spill off the surface (silhouettes) or onto another surface
         zmf = zm.reshape(-1)
-        bad = (jbuf >= 0) & ~(np.isfinite(zmf) & (np.abs(depth - zmf) <= np.float32(max(depth_tolerance, 1e-4) * 2)
-                                                  * zmf))
+        with np.errstate(invalid="ignore"):  # inf − inf where neither the scan nor the mesh is seen
+            bad = (jbuf >= 0) & ~(np.isfinite(zmf) & (np.abs(depth - zmf)
+                                                      <= np.float32(max(depth_tolerance, 1e-4) * 2) * zmf))
         jbuf[bad] = -1
         depth[bad] = np.inf
         stats["mesh_rejected_pixels"] = int(bad.sum())

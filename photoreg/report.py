@@ -109,16 +109,20 @@ def write_report(project: Project, report: dict, *, photos_dir: Path, scan_loade
         h.append("<h2>Against ground truth</h2><p>" + ", ".join(
             f"median {html.escape(k)} = {v:.4g}" for k, v in med.items()) + "</p>")
     h.append("<h2>Photos</h2><table><tr><th>photo</th><th>f (px)</th><th>k1</th><th>control</th>"
-             "<th>RMSE (px)</th><th>σ centre (mm)</th><th>σ angles (°)</th><th>overlay</th><th>residuals</th></tr>")
+             "<th>RMSE (px)</th><th>manual points: n, RMSE / max (px)</th>"
+             "<th>σ centre (mm)</th><th>σ angles (°)</th><th>overlay</th><th>residuals</th></tr>")
     for name, cam, d, ov, hist in rows:
         sc = d.get("std_center_m")
         sa = d.get("std_angles_deg")
+        man = (f"{d['manual_control_points']}: {d['manual_rmse_px']:.2f} / {d['manual_max_px']:.2f}"
+               if d.get("manual_control_points") else "")
         h.append(
             f"<tr><td>{html.escape(name)}</td><td>{cam.fx:.2f}</td><td>{cam.dist[0]:+.4f}</td>"
             f"<td>{d.get('control_points', '')}</td><td>{d.get('control_rmse_px', float('nan')):.3f}</td>"
-            f"<td>{np.linalg.norm(sc) * 1000:.2f}</td>" if sc else
+            f"<td>{man}</td><td>{np.linalg.norm(sc) * 1000:.2f}</td>" if sc else
             f"<tr><td>{html.escape(name)}</td><td>{cam.fx:.2f}</td><td>{cam.dist[0]:+.4f}</td>"
-            f"<td>{d.get('control_points', '')}</td><td>{d.get('control_rmse_px', float('nan')):.3f}</td><td></td>")
+            f"<td>{d.get('control_points', '')}</td><td>{d.get('control_rmse_px', float('nan')):.3f}</td>"
+            f"<td>{man}</td><td></td>")
         h.append(f"<td>{np.max(sa):.4f}</td>" if sa else "<td></td>")
         h.append(f"<td>{f'<img src={ov!r}>' if ov else ''}</td><td>{f'<img src={hist!r}>' if hist else ''}</td></tr>")
     h.append("</table>")

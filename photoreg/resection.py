@@ -1281,6 +1281,7 @@ def locate_photo(photo, scan, *, init: Camera | None = None, intrinsics: Camera 
 
     init, intrinsics = fit_size(init), fit_size(intrinsics)
     rep: dict = {"rounds": []}
+    r0 = None
     if control_points is not None:
         uv, xyz = control_points
         ccfg = ResectionConfig(**{**cfg.resection.__dict__, "threshold_px": cfg.control_threshold_px,
@@ -1346,6 +1347,10 @@ def locate_photo(photo, scan, *, init: Camera | None = None, intrinsics: Camera 
             rep["rounds"].append(entry)
             if result is not None:
                 break
+            if r0 is not None:  # features fail (e.g. across modalities): the control points' pose stands
+                rep["features_failed"] = f"round {rnd + 1} ({kind} matching, {int(ok.sum())} 2D–3D): {e}"
+                result = r0
+                break
             raise RegistrationError(f"round {rnd + 1} ({kind} matching, {int(ok.sum())} 2D–3D): {e}") from None
         dth, dc = r.camera.pose_error(cam)
         motion = _pixel_motion(cam, r.camera, X[ok][r.inliers])
@@ -1364,6 +1369,16 @@ def locate_photo(photo, scan, *, init: Camera | None = None, intrinsics: Camera 
             break
     else:
         rep["converged"] = False
+    if r0 is not None and result is not r0:
+        # features that pass their own checks but contradict the control points (wrong matches that happen
+        # to agree with each other) lose to the points the user gave
+        e = reprojection_errors(result.camera, r0.points2d[r0.inliers], r0.points3d[r0.inliers])
+        med = float(np.nanmedian(e)) if np.isfinite(e).any() else math.inf
+        rep["control_points_median_px"] = med
+        if not med <= max(cfg.control_threshold_px, 3.0 * r0.rmse_px):
+            rep["features_failed"] = (f"the feature pose puts the control points {med:.1f} px (median) from their "
+                                      "pixels: kept the control points' pose")
+            result = r0
     rep["time_s"] = time.perf_counter() - t0
     result.report["locate"] = rep
     if progress is not None:

@@ -233,3 +233,28 @@ def test_a_killed_run_prints_no_glog_stack_dump():
     code = "from photoreg._colmap import pycolmap; import os, signal; os.kill(os.getpid(), signal.SIGTERM)"
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == -15 and "stack trace" not in r.stderr and "Aborted" not in r.stderr, r.stderr[:500]
+
+
+def test_register_control_point_files_are_checked_before_sfm(tmp_path, shared_data):
+    """A control-point file must name a photo (a typo would be ignored silently) and hold ≥ 6 points."""
+    import shutil
+
+    import cv2
+    import numpy as np
+
+    proj = tmp_path / "p"
+    (proj / "photos").mkdir(parents=True)
+    (proj / "scan").mkdir()
+    shutil.copy(shared_data / "scans" / "ptx" / "no-color.ptx", proj / "scan")
+    cv2.imwrite(str(proj / "photos" / "IMG_0001.jpg"), np.zeros((64, 64, 3), np.uint8))
+    (proj / "control_points").mkdir()
+    (proj / "control_points" / "IMG_0010.csv").write_text("1,2,3,4,5\n")
+    r = _cli("register", str(proj))
+    assert r.returncode == 2 and "IMG_0010.csv" in r.stderr and "names no photo" in r.stderr, r.stderr
+    assert "structure from motion" not in r.stdout
+    (proj / "control_points" / "IMG_0010.csv").rename(proj / "control_points" / "IMG_0001.csv")
+    r = _cli("register", str(proj))
+    assert r.returncode == 2 and "IMG_0001.csv" in r.stderr and "at least 6" in r.stderr, r.stderr
+    (proj / "control_points" / "IMG_0001.csv").write_text("u,v,X,Y\n1,2,3,4\n")
+    r = _cli("register", str(proj))
+    assert r.returncode == 2 and "lacks column(s) z" in r.stderr, r.stderr

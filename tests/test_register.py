@@ -241,3 +241,64 @@ def test_direct_refinement_step_reuses_earlier_steps_and_reports_per_photo(regis
         assert np.allclose(after[n].R, before[n].R) and np.allclose(after[n].center, before[n].center)
     assert evaluate_against_ground_truth(after, gt)["median"]["rotation_deg"] < 0.1
 
+
+
+def _click_control_points(root: Path, name: str, n: int, rng, wrong: int | None = None) -> int:
+    """``control_points/<stem>.csv``: ``n`` scan points spread over the photo, at their true pixels + 0.5 px noise
+    (a careful user's clicks); ``wrong``: that row is clicked 47 px off. Returns the row count."""
+    from photoreg.formats import load_scan
+    from photoreg.render import render_pinhole
+
+    cam = _gt(root)[name]
+    scan = load_scan(next((root / "scan").iterdir())).finite()
+    r = render_pinhole(scan, cam)
+    ys, xs = np.nonzero(r.index >= 0)
+    pick = rng.choice(len(ys), min(4000, len(ys)), replace=False)
+    pts = np.stack([xs[pick], ys[pick]], 1).astype(float)
+    chosen, d = [0], np.linalg.norm(pts - pts[0], axis=1)
+    for _ in range(n - 1):  # farthest-point spread, as a user picks points all over the photo
+        j = int(np.argmax(d))
+        chosen.append(j)
+        d = np.minimum(d, np.linalg.norm(pts - pts[j], axis=1))
+    X = scan.xyz[r.index[ys[pick][chosen], xs[pick][chosen]]]
+    uv = cam.project(X) + rng.normal(0, 0.5, (len(X), 2))
+    if wrong is not None:
+        uv[wrong] += [40.0, -25.0]
+    (root / "control_points").mkdir(exist_ok=True)
+    rows = ["name,u,v,X,Y,Z"] + [f"p{i},{a[0]:.2f},{a[1]:.2f},{b[0]:.4f},{b[1]:.4f},{b[2]:.4f}"
+                                 for i, (a, b) in enumerate(zip(uv, X))]
+    (root / "control_points" / f"{Path(name).stem}.csv").write_text("\n".join(rows) + "\n")
+    return len(rows) - 1
+
+
+def test_manual_control_points_register_photos_the_scan_intensity_does_not_match(tmp_path):
+    """The scan's intensity deliberately unlike the photos (``intensity_mode="nonmonotone"``, as in the direct
+    refinement's tests): SIFT between a photo and the scan's render finds nothing (on the 12-photo scene every seed
+    candidate tried failed, station panorama and search, about a minute each, before manual points were read).
+    With 12 clicked points on each of two photos, one click 47 px off, those photos seed the SfM model's
+    transfer and every photo is registered.
+
+    Measured on the 12-photo scene: 12/12, median 0.047° / 2.2 mm, 43 s after SfM (with the direct step on:
+    0.074° / 4.8 mm, so it stays off); here 7 photos."""
+    from photoreg.pipeline.register import RegisterConfig, register_project
+    from photoreg.synthetic import make_grotto
+
+    root = tmp_path / "unlike"
+    make_grotto(0, n_photos=N_PHOTOS, scale=0.5, intensity_mode="nonmonotone").save(root)
+    rng = np.random.default_rng(5)
+    names = ["IMG_0002.jpg", "IMG_0006.jpg"]
+    _click_control_points(root, names[0], 12, rng, wrong=3)
+    _click_control_points(root, names[1], 12, rng)
+    rep = register_project(root, config=RegisterConfig(seeds=2, formats=["colmap"]), ground_truth=_gt(root))
+    ev = rep["ground_truth"]
+    assert ev["registered"] == N_PHOTOS, rep["skipped"]
+    assert sorted(rep["steps"]["seeds"]["located"]) == names  # the clicked photos are the seeds
+    med = ev["median"]
+    assert med["rotation_deg"] < 0.1 and med["centre_m"] < 0.005, med
+    assert max(r["rotation_deg"] for r in ev["per_image"].values()) < 0.2
+    # the wrong click is rejected; the others agree with the final camera (the user's own check, in the report)
+    assert rep["per_image"][names[0]]["manual_control_points"] == 11
+    assert rep["per_image"][names[1]]["manual_control_points"] == 12
+    for n in names:
+        assert rep["per_image"][n]["manual_rmse_px"] < 1.5, rep["per_image"][n]
+    assert "manual points" in (root / "report" / "report.html").read_text()

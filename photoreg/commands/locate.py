@@ -94,6 +94,9 @@ def run(args) -> int:
             raise
         print(f"{args.image.name}: feature-based locating failed ({e}); refining --init directly")
         res = None
+    if res is not None and res.report.get("locate", {}).get("features_failed"):
+        print(f"{args.image.name}: pose from the control points only; features: "
+              f"{res.report['locate']['features_failed']}")
     direct = None
     if args.refine == "direct":
         from ..refine import refine_direct

@@ -92,6 +92,35 @@ class Project:
         files = sorted(p for p in d.iterdir() if p.suffix.lower() in MESH_SUFFIXES) if d.is_dir() else []
         return files[0] if files else None
 
+    def control_point_files(self, photos: list[Path]) -> dict[str, Path]:
+        """Manual control points per photo: ``control_points/<photo name or stem>.csv`` ({photo name: file}).
+
+        A file that names no photo is an error (a typo would otherwise be ignored silently), and so is a
+        photo with two files."""
+        d = self.root / "control_points"
+        if not d.is_dir():
+            return {}
+        by_key = {}
+        for p in photos:
+            by_key.setdefault(p.name.lower(), p.name)
+            by_key.setdefault(p.stem.lower(), p.name)
+        out: dict[str, Path] = {}
+        for f in sorted(d.iterdir()):
+            if f.name.startswith(".") or not f.is_file():
+                continue
+            if f.suffix.lower() != ".csv":
+                raise InputError("expected CSV files named after the photos (IMG_0001.csv: rows u,v,X,Y,Z)",
+                                 path=f, field="control_points")
+            name = by_key.get(f.stem.lower())
+            if name is None:
+                raise InputError(f"names no photo in photos/ (expected <photo name>.csv, e.g. "
+                                 f"{photos[0].stem}.csv)", path=f, field="control_points")
+            if name in out:
+                raise InputError(f"photo {name} has two control-point files ({out[name].name}, {f.name})",
+                                 path=d, field="control_points")
+            out[name] = f
+        return out
+
     def step_dir(self, name: str) -> Path:
         return self.work / name
 

@@ -59,6 +59,9 @@ class RegisterConfig:
     #: how seeds get their first viewpoint: "auto" (station panorama if the scan has one, else the search),
     #: "station", "search"
     seed_start: str = "auto"
+    #: seed candidates tried before giving up (None: 3 × seeds): when features do not match across the photos and
+    #: the scan's intensity, every try fails after its search, and manual control points are the way on
+    seed_tries: int | None = None
     #: longest side of the photos for the seeds' matching (None: full resolution)
     locate_max_size: int | None = None
     #: control points per photo kept for the adjustment (best NCC first)
@@ -94,6 +97,8 @@ class RegisterConfig:
     def __post_init__(self):
         if self.seeds < 1:
             raise InputError(f"seeds must be ≥ 1, got {self.seeds}", field="register.seeds")
+        if self.seed_tries is not None and self.seed_tries < 1:
+            raise InputError(f"seed_tries must be ≥ 1, got {self.seed_tries}", field="register.seed_tries")
         if self.seed_start not in ("auto", "station", "search"):
             raise InputError(f"seed_start {self.seed_start!r} is not one of auto, station, search",
                              field="register.seed_start")
@@ -279,6 +284,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
             say(f"skipping {p.name}: {why}")
     if not readable:
         raise InputError("none of the photos can be read", path=project.root / "photos")
+    manual, manual_files = _manual_control_points(project, photos, readable, say)
 
     _scan_cache: dict = {}
 
@@ -326,41 +332,66 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         if no_match_reason:
             raise RegistrationError(f"{scan_path.name}: {no_match_reason}; photos cannot be located against it")
         sc = scan()
-        candidates = choose_seeds(model, cfg.seeds) if model is not None else [p.name for p in readable]
-        want = cfg.seeds if model is not None else len(candidates)
+        auto = choose_seeds(model, cfg.seeds) if model is not None else [p.name for p in readable]
+        in_model = [n for n in manual if model is None or n in model.cameras]
+        # photos with manual control points are the seeds; the automatic ones only make up a shortfall
+        candidates = in_model + ([n for n in auto if n not in manual] if len(in_model) < 2 or model is None else [])
+        want = max(cfg.seeds, len(in_model)) if model is not None else len(candidates)
+        max_fail = cfg.seed_tries or 3 * cfg.seeds
         located, tried = {}, {}
         use_station = cfg.seed_start == "station" or (cfg.seed_start == "auto" and sc.station is not None)
+        lcfg = dataclasses.replace(_locate_config(cfg), search_max_seconds=cfg.search_max_seconds)
         for name in candidates:
             if len(located) >= want:
                 break
+            if len([n for n in tried if n not in manual]) >= max_fail:
+                say(f"  {max_fail} seed candidates failed: no more are tried (seed_tries)")
+                break
             img = _read_photo(project.root / "photos" / name)
             intr = model.intrinsics.get(name) if model is not None else None
-            say(f"locating seed {name} against the scan ({'station panorama' if use_station else 'search'})")
             t0 = time.perf_counter()
-            try:
-                res = locate_photo(img, sc, intrinsics=intr, mesh=mesh(), station=use_station,
-                                   search=not use_station, config=_locate_config(cfg))
-            except RegistrationError as e:
-                if use_station:  # the station did not work: try the search
-                    try:
-                        res = locate_photo(img, sc, intrinsics=intr, mesh=mesh(), search=True,
-                                           config=_locate_config(cfg))
-                    except RegistrationError as e2:
-                        tried[name] = str(e2)
-                        continue
-                else:
-                    tried[name] = str(e)
+            if name in manual:
+                say(f"locating seed {name} from its {len(manual[name][0])} manual control points")
+                try:
+                    res = locate_photo(img, sc, intrinsics=intr, mesh=mesh(), control_points=manual[name],
+                                       config=lcfg)
+                except RegistrationError as e:
+                    tried[name] = f"manual control points: {e}"
+                    say(f"  {name}: {tried[name]}")
                     continue
+            else:
+                say(f"locating seed {name} against the scan ({'station panorama' if use_station else 'search'})")
+                try:
+                    res = locate_photo(img, sc, intrinsics=intr, mesh=mesh(), station=use_station,
+                                       search=not use_station, config=lcfg)
+                except RegistrationError as e:
+                    if use_station:  # the station did not work: try the search
+                        try:
+                            res = locate_photo(img, sc, intrinsics=intr, mesh=mesh(), search=True, config=lcfg)
+                        except RegistrationError as e2:
+                            tried[name] = str(e2)
+                            continue
+                    else:
+                        tried[name] = str(e)
+                        continue
             rec = _resection_record(res)
             rec["seconds"] = round(time.perf_counter() - t0, 2)
+            loc = res.report.get("locate", {})
+            if loc.get("features_failed"):
+                rec["features_failed"] = loc["features_failed"]
             located[name] = rec
-            say(f"  {name}: {res.summary()}")
+            say(f"  {name}: {res.summary()}"
+                + (f" (from the control points only: {loc['features_failed']})" if loc.get("features_failed") else ""))
         write_json_atomic(tmp / "seeds.json", {"located": located, "failed": tried})
         if not located:
-            raise RegistrationError("no photo could be located against the scan: "
-                                    + "; ".join(f"{k}: {v}" for k, v in tried.items()))
+            hint = ("" if manual else "; if features do not match between the photos and the scan's "
+                    f"{_attribute} (different modalities), give manual control points for two photos: "
+                    "control_points/<photo>.csv with rows u,v,X,Y,Z (photo pixel, scan coordinates)")
+            raise RegistrationError(f"no photo could be located against the scan (tried {len(tried)}): "
+                                    + "; ".join(f"{k}: {v}" for k, v in tried.items()) + hint)
         return {"located": sorted(located), "failed": tried}
 
+    inputs = inputs + manual_files
     fp = fingerprint(inputs, root=project.root, config=cfg_d)
     seeds_summary, _ = run_step(project, "02_seeds", step_seeds, fingerprint_=fp)
     seeds = json.loads((project.step_dir("02_seeds") / "seeds.json").read_text())["located"]
@@ -406,13 +437,17 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                     shutil.copy2(partial / f"{name}.npz", tmp / f"{name}.npz")
                 continue
             init = starts.get(name)
-            if init is None and not cfg.search_unplaced:
+            if init is None and name not in manual and not cfg.search_unplaced:
                 why = (model.unregistered.get(name) if model is not None else None) or "not in the SfM model"
                 rep[name] = {"ok": False, "reason": f"{why} (search_unplaced = false: not searched)"}
                 continue
             img = _read_photo(project.root / "photos" / name)
+            mcp = manual.get(name)
             try:
-                if init is not None:
+                if mcp is not None:  # the user's points first: features from their pose, or the points alone
+                    res = locate_photo(img, sc, intrinsics=init, mesh=mesh(), control_points=mcp,
+                                       config=_locate_config(cfg))
+                elif init is not None:
                     res = locate_photo(img, sc, init=init, mesh=mesh(), config=_locate_config(cfg))
                 else:
                     say(f"  {name} is not in the SfM model: automatic viewpoint search against the scan (can take "
@@ -427,15 +462,30 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                 continue
             inl = np.asarray(res.inliers, bool)
             uv, X = res.points2d[inl], res.points3d[inl]
+            only_manual = bool(res.report.get("locate", {}).get("features_failed"))
+            if mcp is not None and only_manual:
+                uv, X = uv[:0], X[:0]
             if len(uv) > cfg.max_control:
                 sel = np.random.default_rng(0).choice(len(uv), cfg.max_control, replace=False)
                 uv, X = uv[sel], X[sel]
-            np.savez_compressed(tmp / f"{name}.npz", uv=uv, xyz=X)
+            extra = {}
+            if mcp is not None:  # the manual points the pose agrees with join the feature control
+                from ..resection import reprojection_errors
+
+                e = reprojection_errors(res.camera, *mcp)
+                ok = np.isfinite(e) & (e <= _locate_config(cfg).control_threshold_px)
+                extra = {"uv_manual": mcp[0][ok], "xyz_manual": mcp[1][ok]}
+                uv, X = np.concatenate([uv, mcp[0][ok]]), np.concatenate([X, mcp[1][ok]])
+            np.savez_compressed(tmp / f"{name}.npz", uv=uv, xyz=X, **extra)
             out[name] = _resection_record(res)
             rep[name] = {"ok": True, "control": int(len(uv)), "rmse_px": float(res.rmse_px)}
+            if mcp is not None:
+                rep[name].update(manual=int(len(extra["uv_manual"])), manual_rejected=int(len(mcp[0]) - len(
+                    extra["uv_manual"])), features_failed=res.report["locate"].get("features_failed"))
             shutil.copy2(tmp / f"{name}.npz", partial / f"{name}.npz")
             write_json_atomic(done, {"report": rep[name], "located": out[name]})
-            say(f"  control {name}: {len(uv)} points, RMSE {res.rmse_px:.3f} px")
+            say(f"  control {name}: {len(uv)} points, RMSE {res.rmse_px:.3f} px"
+                + (f" ({rep[name]['manual']} manual)" if mcp is not None else ""))
         if progress:
             progress(len(names), len(names), "")
         write_json_atomic(tmp / "control.json", {"located": out, "report": rep})
@@ -446,10 +496,12 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         shutil.rmtree(stale, ignore_errors=True)
     cdir = project.step_dir("04_control")
     control_json = json.loads((cdir / "control.json").read_text())
-    control = {}
+    control, manual_control = {}, {}
     for name in control_json["located"]:
         z = np.load(cdir / f"{name}.npz")
         control[name] = (z["uv"], z["xyz"])
+        if "uv_manual" in z:
+            manual_control[name] = (z["uv_manual"], z["xyz_manual"])
 
     # ---- 05 adjust
     def step_adjust(tmp: Path) -> dict:
@@ -541,7 +593,8 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                   "control": control_summary, "adjust": _brief(adjust_summary), "direct": direct_summary,
                   "export": export_summary},
               "cameras": {n: c.to_dict() for n, c in final_cams.items()},
-              "per_image": _per_image(final_cams, control, control_json, adjust_summary, direct_records),
+              "per_image": _per_image(final_cams, control, control_json, adjust_summary, direct_records,
+                                      manual_control),
               "seconds": round(time.perf_counter() - t_all, 2), "fingerprint": fp_prev}
     if ground_truth:
         report["ground_truth"] = evaluate_against_ground_truth(final_cams, ground_truth)
@@ -552,6 +605,27 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
     except ImportError:  # pragma: no cover
         write_json_atomic(project.report_dir / "report.json", report)
     return report
+
+
+def _manual_control_points(project: Project, photos: list, readable: list, say) -> tuple[dict, list]:
+    """``control_points/<photo>.csv`` of the readable photos, read and checked before any work:
+    ({photo name: (uv, xyz)}, [files])."""
+    from ..resection import read_control_points
+
+    files = project.control_point_files(photos)
+    ok = {p.name for p in readable}
+    out = {}
+    for name, f in files.items():
+        if name not in ok:
+            continue
+        uv, xyz = read_control_points(f)
+        if len(uv) < 6:
+            raise InputError(f"{len(uv)} control points; a photo needs at least 6 (a resection with unknown "
+                             "focal length)", path=f, field="control_points")
+        out[name] = (uv, xyz)
+    if out:
+        say(f"manual control points for {len(out)} photos: " + ", ".join(f"{n} ({len(v[0])})" for n, v in out.items()))
+    return out, sorted(files.values())
 
 
 def _brief(summary: dict) -> dict:
@@ -606,7 +680,7 @@ def _direct_refine(project: Project, cfg: RegisterConfig, cams: dict, control: d
     return out
 
 
-def _per_image(final_cams, control, control_json, adjust_summary, direct_records=None) -> dict:
+def _per_image(final_cams, control, control_json, adjust_summary, direct_records=None, manual_control=None) -> dict:
     out = {}
     images = (adjust_summary.get("report") or {}).get("images", {}) if isinstance(adjust_summary, dict) else {}
     for n, cam in final_cams.items():
@@ -619,6 +693,13 @@ def _per_image(final_cams, control, control_json, adjust_summary, direct_records
             d["control_points"] = int(len(e))
             d["control_rmse_px"] = float(np.sqrt(np.mean(e ** 2))) if len(e) else math.nan
             d["control_inliers_2px"] = int((e < 2.0).sum())
+        if manual_control and n in manual_control:  # the user's own check: their points under the final camera
+            from ..resection import reprojection_errors
+
+            e = reprojection_errors(cam, *manual_control[n])
+            d["manual_control_points"] = int(len(e))
+            d["manual_rmse_px"] = float(np.sqrt(np.nanmean(e ** 2))) if len(e) else math.nan
+            d["manual_max_px"] = float(np.nanmax(e)) if len(e) else math.nan
         loc = control_json["located"].get(n)
         if loc:
             d["std_center_m"] = loc["std_center_m"]
