@@ -499,23 +499,69 @@ def test_nerfstudio_blender_style_and_errors(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------- dispatch
+def _blank_png(path: Path, w: int, h: int) -> None:
+    import cv2
+
+    cv2.imwrite(str(path), np.zeros((h, w), np.uint8))
+
+
+def test_mvstex_round_trip_and_convention(tmp_path):
+    """mvs-texturing's .cam: the pose as is, f over the larger side (MVE ``CameraInfo::fill_calibration``,
+    landscape and portrait), the principal point over the size in MVE pixels, whose top-left centre is (0.5, 0.5)
+    (texrecon's ``get_pixel_coords`` subtracts 0.5). Checked against MVE's projection formula, written out here."""
+    from photoreg.formats import mvstex
+
+    cams = [c.copy(dist=np.zeros(5)) for c in _random_cameras(21, n=4)]
+    cams[1] = cams[1].copy(width=1200, height=1800, cx=611.3, cy=905.2)  # portrait
+    files = write_cameras(tmp_path, cams, "mvstex")
+    assert [p.name for p in files] == [f"{Path(c.name).stem}.cam" for c in cams]
+    for c, p in zip(cams, files):
+        _blank_png(tmp_path / f"{Path(c.name).stem}.jpg", c.width, c.height)
+        v = [float(x) for x in p.read_text().split()]
+        t, R, (f, d0, d1, pa, ppx, ppy) = np.array(v[:3]), np.array(v[3:12]).reshape(3, 3), v[12:]
+        w, h = c.width, c.height
+        ax, ay = (f * h / pa, f * h) if w / h * pa < 1 else (f * w, f * w * pa)  # fill_calibration
+        K = np.array([[ax, 0, w * ppx], [0, ay, h * ppy], [0, 0, 1.0]])
+        X = _points(c)
+        x = (X @ R.T + t) @ K.T
+        np.testing.assert_allclose(x[:, :2] / x[:, 2:] - 0.5, c.project(X), atol=1e-6)
+        assert d0 == d1 == 0.0
+    back = read_cameras(tmp_path)
+    _assert_same(cams, back)
+    assert detect_camera_format(files[0]) == "mvstex"
+    with pytest.raises(InputError, match="lens distortion"):
+        mvstex.write_mvstex_cameras(tmp_path / "d", [cams[0].copy(dist=[0.1, 0, 0, 0, 0])])
+    (tmp_path / "x").mkdir()
+    (tmp_path / "x" / "a.cam").write_text("0 0 0 1 0 0 0 1 0 0 0 1\n0.8 0 0 1 0.5 0.5\n")
+    with pytest.raises(InputError, match="no image a.jpg"):
+        read_cameras(tmp_path / "x")
+    _blank_png(tmp_path / "x" / "a.png", 64, 48)
+    (tmp_path / "x" / "a.cam").write_text("0 0 0 1 0 0\n")
+    with pytest.raises(InputError, match="18 numbers"):
+        read_cameras(tmp_path / "x")
+
+
 def test_dispatch_every_format(tmp_path):
     cams = _random_cameras(16, n=3, centred=True, distortion=lambda i: [0.01 * i, -0.003, 0, 0, 0])
     sizes = [(c.width, c.height) for c in cams]
     worst = {}
     for fmt in FORMATS:
         d = tmp_path / fmt
+        ref = [pmvs.undistorted_camera(c) for c in cams] if fmt in ("pmvs", "mvstex") else cams
         files = write_cameras(d, cams, fmt, points3d=np.zeros((4, 3)), undistort=True) if fmt == "pmvs" else \
-            write_cameras(d, cams, fmt, points3d=np.zeros((4, 3)))
+            write_cameras(d, ref, fmt, points3d=np.zeros((4, 3)))
         assert all(p.is_file() for p in files)
         assert detect_camera_format(d) == fmt
         if fmt == "bundler":
             back = read_cameras(d, image_sizes=sizes)
         elif fmt == "pmvs":
             back = [pmvs.read_pmvs_camera(p, image_size=s) for p, s in zip(files, sizes)]
+        elif fmt == "mvstex":  # the images beside the .cam files give the sizes
+            for c in cams:
+                _blank_png(d / f"{Path(c.name).stem}.jpg", c.width, c.height)
+            back = read_cameras(d)
         else:
             back = read_cameras(d)
-        ref = [pmvs.undistorted_camera(c) for c in cams] if fmt == "pmvs" else cams
         worst[fmt] = _assert_same(ref, back)
         assert not list(d.rglob(".*.tmp*"))  # atomic writes leave no temporary files
     assert set(worst) == set(FORMATS)

@@ -115,7 +115,8 @@ def test_camera_files_are_read_back(registered):
 
 
 def test_pmvs_and_bundler_exports_carry_resampled_photos(registered):
-    """The photos have distortion and an off-centre principal point, which PMVS and Bundler cannot hold:
+    """The photos have distortion and an off-centre principal point, which PMVS and Bundler cannot hold
+    (nor mvs-texturing the distortion):
     their folders get the photos resampled into cameras they can. A scan point must show the same image
     content in the photo (through its own camera) and in the resampled image (through the exported one):
     correlation over ~1500 points ≥ 0.999, and clearly above the same with a 1 px shift (measured on the
@@ -133,7 +134,7 @@ def test_pmvs_and_bundler_exports_carry_resampled_photos(registered):
         m = uv.astype(np.float32).reshape(-1, 1, 2)
         return cv2.remap(img, m[..., 0], m[..., 1], cv2.INTER_LINEAR).ravel()
 
-    for fmt in ("pmvs", "bundler"):
+    for fmt in ("pmvs", "bundler", "mvstex"):
         back = read_cameras(root / "cameras" / fmt)
         assert len(back) == len(cams), rep["steps"]["export"]
         for i, b in enumerate(back[:2]):
@@ -302,3 +303,8 @@ def test_manual_control_points_register_photos_the_scan_intensity_does_not_match
     for n in names:
         assert rep["per_image"][n]["manual_rmse_px"] < 1.5, rep["per_image"][n]
     assert "manual points" in (root / "report" / "report.html").read_text()
+    rows = (root / "report" / "manual_control_points.csv").read_text().splitlines()
+    assert rows[0] == "photo,file,point,u,v,X,Y,Z,residual_px,used" and len(rows) == 25
+    wrong = [r.split(",") for r in rows[1:] if r.split(",")[2] == "4" and r.startswith(names[0])][0]
+    assert wrong[1] == "IMG_0002.csv" and wrong[-1] == "0" and float(wrong[-2]) > 20  # the click 47 px off
+    assert sum(r.endswith(",1") for r in rows[1:]) == 23

@@ -44,11 +44,11 @@ __all__ = ["FORMATS", "write_cameras", "read_cameras", "detect_camera_format", "
 log = logging.getLogger(__name__)
 
 #: the formats ``write_cameras`` / ``read_cameras`` understand
-FORMATS = ["colmap", "colmap-bin", "metashape", "bundler", "pmvs", "opencv", "nerfstudio"]
+FORMATS = ["colmap", "colmap-bin", "metashape", "bundler", "pmvs", "opencv", "nerfstudio", "mvstex"]
 _ALIASES = {"colmap-text": "colmap", "colmap-txt": "colmap", "colmap_text": "colmap", "colmap-binary": "colmap-bin",
             "colmap_bin": "colmap-bin", "agisoft": "metashape", "photoscan": "metashape", "bundle": "bundler",
             "opencv-json": "opencv", "opencv_json": "opencv", "json": "opencv", "transforms": "nerfstudio",
-            "instant-ngp": "nerfstudio"}
+            "instant-ngp": "nerfstudio", "mvs-texturing": "mvstex", "texrecon": "mvstex", "mve": "mvstex"}
 _POINT_FORMATS = {"colmap", "colmap-bin", "bundler"}
 
 
@@ -226,6 +226,10 @@ def write_cameras(folder_or_path, cameras: Sequence[Camera], fmt: str, *, points
         from .opencv_json import write_opencv_cameras
 
         return write_opencv_cameras(dest, cameras, image_names=image_names, **opts)
+    if f == "mvstex":
+        from .mvstex import write_mvstex_cameras
+
+        return write_mvstex_cameras(dest, cameras, image_names=image_names, **opts)
     from .nerfstudio import write_transforms_json
 
     path = dest if dest.suffix.lower() == ".json" else dest / "transforms.json"
@@ -264,8 +268,11 @@ def detect_camera_format(path) -> str:
             return "metashape"
         if any("camera_matrix" in _head(p) for p in sorted(path.glob("*.json"))[:3]):
             return "opencv"
-        raise InputError("no camera files recognised in this folder (looked for COLMAP cameras/images, "
-                         "bundle.out, transforms.json, txt/ P matrices, a Metashape XML, OpenCV JSON)", path=path)
+        if any(path.glob("*.cam")):
+            return "mvstex"
+        raise InputError("no camera files recognised in this folder (looked for COLMAP cameras/images, bundle.out, "
+                         "transforms.json, txt/ P matrices, a Metashape XML, OpenCV JSON, mvs-texturing .cam)",
+                         path=path)
     name, suf = path.name.lower(), path.suffix.lower()
     if name in ("cameras.txt", "images.txt", "points3d.txt", "rigs.txt", "frames.txt"):
         return "colmap"
@@ -274,6 +281,8 @@ def detect_camera_format(path) -> str:
     head = _head(path)
     if suf == ".out" or head.startswith("# Bundle file"):
         return "bundler"
+    if suf == ".cam":
+        return "mvstex"
     if head.lstrip().startswith("CONTOUR"):
         return "pmvs"
     if "<document" in head or "<chunk" in head:
@@ -328,6 +337,10 @@ def read_cameras(path, fmt: str | None = None, **opts) -> list[Camera]:
         from .opencv_json import read_opencv_camera, read_opencv_cameras
 
         return read_opencv_cameras(path, **opts) if path.is_dir() else [read_opencv_camera(path, **opts)]
+    if f == "mvstex":
+        from .mvstex import read_mvstex_cameras
+
+        return read_mvstex_cameras(path if path.is_dir() else path.parent, **opts)
     from .nerfstudio import read_transforms_json
 
     return read_transforms_json(path / "transforms.json" if path.is_dir() else path, **opts)
@@ -465,7 +478,7 @@ def read_posed_cameras(path, *, image_dir=None) -> list[Camera]:
             out.append(e)
         return out
     opts = {}
-    if detect_camera_format(path) == "bundler" and image_dir is not None:
+    if detect_camera_format(path) in ("bundler", "mvstex") and image_dir is not None:
         opts["image_dir"] = image_dir
     cams = read_cameras(path, **opts)
     if not cams:

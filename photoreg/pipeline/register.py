@@ -47,7 +47,7 @@ from .model_io import load_model, save_model
 log = logging.getLogger(__name__)
 
 STEPS = ["01_sfm", "02_seeds", "03_transfer", "04_control", "05_adjust", "06_direct", "07_export"]
-CAMERA_FORMATS = ["colmap", "colmap-bin", "metashape", "bundler", "pmvs", "opencv", "nerfstudio"]
+CAMERA_FORMATS = ["colmap", "colmap-bin", "metashape", "bundler", "pmvs", "opencv", "nerfstudio", "mvstex"]
 
 
 @dataclass
@@ -59,8 +59,9 @@ class RegisterConfig:
     #: how seeds get their first viewpoint: "auto" (station panorama if the scan has one, else the search),
     #: "station", "search"
     seed_start: str = "auto"
-    #: seed candidates tried before giving up (None: 3 × seeds): when features do not match across the photos and
-    #: the scan's intensity, every try fails after its search, and manual control points are the way on
+    #: seed candidates tried before giving up (None: seeds + 1, at least 4): when features do not match across
+    #: the photos and the scan's intensity, every try fails after its search, and manual control points are the
+    #: way on
     seed_tries: int | None = None
     #: longest side of the photos for the seeds' matching (None: full resolution)
     locate_max_size: int | None = None
@@ -337,7 +338,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         # photos with manual control points are the seeds; the automatic ones only make up a shortfall
         candidates = in_model + ([n for n in auto if n not in manual] if len(in_model) < 2 or model is None else [])
         want = max(cfg.seeds, len(in_model)) if model is not None else len(candidates)
-        max_fail = cfg.seed_tries or 3 * cfg.seeds
+        max_fail = cfg.seed_tries or max(4, cfg.seeds + 1)
         located, tried = {}, {}
         use_station = cfg.seed_start == "station" or (cfg.seed_start == "auto" and sc.station is not None)
         lcfg = dataclasses.replace(_locate_config(cfg), search_max_seconds=cfg.search_max_seconds)
@@ -384,11 +385,11 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                 + (f" (from the control points only: {loc['features_failed']})" if loc.get("features_failed") else ""))
         write_json_atomic(tmp / "seeds.json", {"located": located, "failed": tried})
         if not located:
-            hint = ("" if manual else "; if features do not match between the photos and the scan's "
+            hint = ("" if manual else "If features do not match between the photos and the scan's "
                     f"{_attribute} (different modalities), give manual control points for two photos: "
-                    "control_points/<photo>.csv with rows u,v,X,Y,Z (photo pixel, scan coordinates)")
-            raise RegistrationError(f"no photo could be located against the scan (tried {len(tried)}): "
-                                    + "; ".join(f"{k}: {v}" for k, v in tried.items()) + hint)
+                    "control_points/<photo>.csv with rows u,v,X,Y,Z (photo pixel, scan coordinates). ")
+            raise RegistrationError(f"no photo could be located against the scan ({len(tried)} tried). {hint}Per "
+                                    "photo: " + "; ".join(f"{k}: {v}" for k, v in tried.items()))
         return {"located": sorted(located), "failed": tried}
 
     inputs = inputs + manual_files
@@ -560,7 +561,8 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         # one pass over the photos (each read once): colours of the COLMAP points, resampled PMVS / Bundler images
         fmts = list(cfg.formats)
         sparse = _control_points_for_export(names, cams, control) if {"colmap", "colmap-bin"} & set(fmts) else None
-        targets = {f: t for f in ("pmvs", "bundler") if f in fmts and (t := _resampled_cameras(f, cams)) is not None}
+        targets = {f: t for f in ("pmvs", "bundler", "mvstex")
+                   if f in fmts and (t := _resampled_cameras(f, cams)) is not None}
         resampled = _photo_pass(tmp / "cameras", names, cams, sparse, targets, project.root / "photos", say)
         if sparse is not None:
             say(f"cameras/colmap: {len(sparse[0])} scan control points with their tracks as points3D")
@@ -571,6 +573,8 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
             try:
                 if fmt == "pmvs":
                     paths = write_cameras(tmp / "cameras" / fmt, cams, fmt, image_names=names, undistort=True)
+                elif fmt == "mvstex":  # beside its resampled photos
+                    paths = write_cameras(tmp / "cameras" / fmt, targets[fmt], fmt, image_names=names)
                 elif fmt == "bundler" and fmt in targets:  # the resampled photos, in their centred cameras
                     paths = write_cameras(tmp / "cameras" / fmt, targets[fmt], fmt,
                                           image_names=[f"undistorted/{n}" for n in names])
@@ -598,6 +602,9 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
               "seconds": round(time.perf_counter() - t_all, 2), "fingerprint": fp_prev}
     if ground_truth:
         report["ground_truth"] = evaluate_against_ground_truth(final_cams, ground_truth)
+    if manual:
+        _write_manual_residuals(project.report_dir / "manual_control_points.csv", final_cams, manual,
+                                manual_control, manual_files)
     try:
         from ..report import write_report
 
@@ -605,6 +612,31 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
     except ImportError:  # pragma: no cover
         write_json_atomic(project.report_dir / "report.json", report)
     return report
+
+
+def _write_manual_residuals(path: Path, cams: dict, manual: dict, used: dict, files: list) -> None:
+    """Every manual point with its residual under the photo's final camera and whether the run used it (a point
+    the pose disagrees with by more than the control threshold is left out as a wrong click)."""
+    from ..resection import reprojection_errors
+
+    by_photo = {}
+    for f in files:
+        for name in manual:
+            if f.stem.lower() in (name.lower(), Path(name).stem.lower()):
+                by_photo[name] = f.name
+    lines = ["photo,file,point,u,v,X,Y,Z,residual_px,used"]
+    for name in sorted(manual):
+        uv, xyz = manual[name]
+        cam = cams.get(name)
+        e = reprojection_errors(cam, uv, xyz) if cam is not None else np.full(len(uv), np.nan)
+        ok = {(float(a), float(b)) for a, b in used.get(name, (np.zeros((0, 2)),))[0]}
+        for i, ((u, v), X, r) in enumerate(zip(uv, xyz, e), start=1):
+            lines.append(f"{name},{by_photo.get(name, '')},{i},{u:.3f},{v:.3f},{X[0]:.6f},{X[1]:.6f},{X[2]:.6f},"
+                         + (f"{r:.3f}" if np.isfinite(r) else "") + f",{int((float(u), float(v)) in ok)}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text("\n".join(lines) + "\n")
+    os.replace(tmp, path)
 
 
 def _manual_control_points(project: Project, photos: list, readable: list, say) -> tuple[dict, list]:
@@ -738,10 +770,11 @@ def _control_points_for_export(names: list, cams: list, control: dict, max_px: f
 
 
 def _resampled_cameras(fmt: str, cams: list) -> list | None:
-    """The cameras PMVS and Bundler get their photos in (None: Bundler can hold the photos' own).
+    """The cameras PMVS, mvs-texturing and Bundler get their photos in (None: Bundler can hold the photos' own).
 
     PMVS has no lens distortion and reads its own copies of the images: the same K without distortion
-    (``visualize/NNNNNNNN.jpg``, a folder PMVS2 runs on). Bundler's camera has one focal length, a
+    (``visualize/NNNNNNNN.jpg``, a folder PMVS2 runs on); so does mvs-texturing (``<stem>.jpg`` beside
+    ``<stem>.cam``: the folder is its scene argument). Bundler's camera has one focal length, a
     centred principal point and radial k1 k2 only: when a camera has more, every photo goes into a
     distortion-free camera with f = (fx + fy) / 2 and the
     principal point at the image centre (``undistorted/<name>``, which ``list.txt`` names).
@@ -749,8 +782,8 @@ def _resampled_cameras(fmt: str, cams: list) -> list | None:
     from ..formats.bundler import bundler_from_camera
     from ..formats.pmvs import undistorted_camera
 
-    if fmt == "pmvs":
-        return [undistorted_camera(c) for c in cams]  # visualize/ always: PMVS reads its images there
+    if fmt in ("pmvs", "mvstex"):  # always: PMVS reads its images in visualize/, mvs-texturing beside the .cam files
+        return [undistorted_camera(c) for c in cams]
     try:
         for c in cams:
             bundler_from_camera(c)
@@ -780,7 +813,7 @@ def _photo_pass(folder: Path, names: list, cams: list, sparse, targets: dict, ph
         return written
     for f in targets:
         say(f"cameras/{f}: resampling {len(names)} photos into cameras {f} can hold "
-            f"({'visualize/' if f == 'pmvs' else 'undistorted/'})")
+            f"({ {'pmvs': 'visualize/', 'mvstex': '<stem>.jpg beside <stem>.cam'}.get(f, 'undistorted/')})")
     col_sum = np.zeros((len(sparse[0]) if sparse is not None else 0, 3))
     col_n = np.zeros(len(col_sum))
     for i, n in enumerate(names):
@@ -794,7 +827,7 @@ def _photo_pass(folder: Path, names: list, cams: list, sparse, targets: dict, ph
             np.add.at(col_sum, pid, img[px[:, 1], px[:, 0], ::-1].astype(np.float64))
             np.add.at(col_n, pid, 1.0)
         for f, tcams in targets.items():
-            sub = f"visualize/{i:08d}.jpg" if f == "pmvs" else f"undistorted/{n}"
+            sub = {"pmvs": f"visualize/{i:08d}.jpg", "mvstex": f"{Path(n).stem}.jpg"}.get(f, f"undistorted/{n}")
             path = folder / f / sub
             ok, buf = cv2.imencode(".jpg", cams[i].undistort_image(img, tcams[i]), [cv2.IMWRITE_JPEG_QUALITY, 95])
             if not ok:
