@@ -1475,7 +1475,7 @@ def make_grotto(seed: int = 0, *, n_photos: int = 12, photo_size=(1600, 1200), s
                 texel_size: float = 0.003, mesh_spacing: float = 0.05, roughness: float = 0.01,
                 range_noise: float = 0.002, intensity_noise: float = 0.01, intensity_mode: str = "nir",
                 supersample: int = 1, fov_deg: float = 64.0, light_map_texel: float = 0.02,
-                scale: float = 1.0) -> SyntheticScene:
+                scale: float = 1.0, scan_colour: bool = False) -> SyntheticScene:
     """A barrel-vaulted painted niche with a pillar, one scan station and ``n_photos`` photos.
 
     Geometry (world = scan frame, z up): niche ``x ∈ [-2, 2]`` (4 m wide), ``y ∈ [0, 3.2]`` (deep,
@@ -1496,7 +1496,8 @@ def make_grotto(seed: int = 0, *, n_photos: int = 12, photo_size=(1600, 1200), s
     ``|k2| ≤ 0.02``; per-photo exposure (0.75–1.35) and white balance (R, B gains 0.88–1.12).
 
     ``scale`` multiplies ``photo_size`` and divides ``scan_step_deg`` (0.5: 800×600 photos and a
-    0.4° scan, as in the tests); ``texel_size`` (m) and ``mesh_spacing`` (m) set texture and mesh
+    0.4° scan, as in the tests); ``scan_colour``: the scan also has RGB (the albedo in sRGB, as a
+    scanner's camera sees it under flat light); ``texel_size`` (m) and ``mesh_spacing`` (m) set texture and mesh
     resolution, ``light_map_texel`` (m) the resolution of the baked lighting.
     """
     W_, D, Hs = 4.0, 3.2, 2.0
@@ -1625,7 +1626,7 @@ def make_grotto(seed: int = 0, *, n_photos: int = 12, photo_size=(1600, 1200), s
               "niche": {"width": W_, "depth": D, "wall_height": Hs, "vault_radius": R, "pillar_centre": pc.tolist(),
                         "pillar_radius": pr}}
     scan_kw = {"step_deg": scan_step, "range_noise": range_noise, "intensity_noise": intensity_noise,
-               "intensity_mode": intensity_mode}
+               "intensity_mode": intensity_mode, "colour": bool(scan_colour)}
     return _build_scene(name="grotto", seed=seed, parts=[tube, back, pillar], charts=charts, paintings=paintings,
                         field_=field_, texel=texel_size, light=light, sensor=sensor, station=station, scan_kw=scan_kw,
                         cameras=cams, photo_params=_photo_params(seed, len(cams)), params=params)

@@ -541,13 +541,51 @@ def test_mvstex_round_trip_and_convention(tmp_path):
         read_cameras(tmp_path / "x")
 
 
+def test_openmvs_sample_scene_round_trips_byte_for_byte(tmp_path, shared_data):
+    """OpenMVS's own sample scene (Sceaux, MVSI version 3: 11 images, 12,683 points with 45,518 views and colours)
+    parsed whole and written back is the same file: the layout the writer uses is the format's."""
+    from photoreg.formats.openmvs import read_mvs, write_mvs
+
+    src = shared_data / "texturing" / "openmvs_sceaux" / "scene.mvs"
+    scene = read_mvs(src, points=True)
+    assert len(scene.vertices) == 12683 and sum(len(v[0]) for v in scene.views) == 45518
+    out = write_mvs(tmp_path / "rt.mvs", scene)
+    assert out.read_bytes() == src.read_bytes()
+
+
+def test_openmvs_writer_keeps_cameras_points_and_views(tmp_path, caplog):
+    from photoreg.formats.openmvs import read_mvs
+
+    cams = [c.copy(dist=np.zeros(5)) for c in _random_cameras(8, n=4)]
+    cams[3] = cams[1].copy(R=cams[3].R, t=cams[3].t, name=cams[3].name)  # shares cams[1]'s intrinsics
+    xyz = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.5], [7.0, 8.0, 9.0]])
+    rgb = np.array([[10, 20, 30], [40, 50, 60], [70, 80, 90]], np.uint8)
+    obs = [(np.array([0, 1]), np.zeros((2, 2))), (np.array([1]), np.zeros((1, 2))), (np.zeros(0, int), None),
+           (np.array([1]), np.zeros((1, 2)))]
+    files = write_cameras(tmp_path, cams, "openmvs", image_names=[f"images/{c.name}" for c in cams],
+                          points3d=(xyz, rgb), observations=obs)
+    assert files == [tmp_path / "scene.mvs"] and detect_camera_format(tmp_path) == "openmvs"
+    _assert_same(cams, read_cameras(tmp_path))  # names: the images' file names
+    sc = read_mvs(files[0], points=True)
+    assert len(sc.platforms) == 3 and [im["name"] for im in sc.images][0] == f"images/{cams[0].name}"
+    np.testing.assert_allclose(sc.vertices, xyz[:2])  # the point no photo sees is left out
+    assert [v[0].tolist() for v in sc.views] == [[0], [0, 1, 3]] and sc.colors.tolist() == rgb[:2].tolist()
+    with pytest.raises(InputError, match="lens distortion"):
+        write_cameras(tmp_path / "d", [cams[0].copy(dist=[0.1, 0, 0, 0, 0])], "openmvs")
+    import logging
+
+    with caplog.at_level(logging.WARNING):
+        write_cameras(tmp_path / "geo", cams, "openmvs", points3d=(xyz + 5.3e6, rgb), observations=obs)
+    assert "float32" in caplog.text
+
+
 def test_dispatch_every_format(tmp_path):
     cams = _random_cameras(16, n=3, centred=True, distortion=lambda i: [0.01 * i, -0.003, 0, 0, 0])
     sizes = [(c.width, c.height) for c in cams]
     worst = {}
     for fmt in FORMATS:
         d = tmp_path / fmt
-        ref = [pmvs.undistorted_camera(c) for c in cams] if fmt in ("pmvs", "mvstex") else cams
+        ref = [pmvs.undistorted_camera(c) for c in cams] if fmt in ("pmvs", "mvstex", "openmvs") else cams
         files = write_cameras(d, cams, fmt, points3d=np.zeros((4, 3)), undistort=True) if fmt == "pmvs" else \
             write_cameras(d, ref, fmt, points3d=np.zeros((4, 3)))
         assert all(p.is_file() for p in files)

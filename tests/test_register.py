@@ -104,6 +104,12 @@ def test_camera_files_are_read_back(registered):
             assert b is not None, (fmt, n, sorted(back))
             assert np.abs(b.R - c.R).max() < 1e-9 and np.abs(b.center - c.center).max() < 1e-9, fmt
             assert abs(b.fx - c.fx) < 1e-6 and np.abs(b.dist - c.dist).max() < 1e-9, fmt
+    # OpenMVS: the scan control points with their views, the resampled photos where scene.mvs says
+    from photoreg.formats.openmvs import read_mvs
+
+    sc = read_mvs(root / "cameras" / "openmvs" / "scene.mvs", points=True)
+    assert len(sc.vertices) > 1000 and all(len(v[0]) >= 1 for v in sc.views)
+    assert all((root / "cameras" / "openmvs" / im["name"]).is_file() for im in sc.images)
     # nerfstudio's file_path is relative to transforms.json: it must reach the photos
     doc = json.loads((root / "cameras" / "nerfstudio" / "transforms.json").read_text())
     assert all((root / "cameras" / "nerfstudio" / fr["file_path"]).is_file() for fr in doc["frames"])
@@ -134,14 +140,15 @@ def test_pmvs_and_bundler_exports_carry_resampled_photos(registered):
         m = uv.astype(np.float32).reshape(-1, 1, 2)
         return cv2.remap(img, m[..., 0], m[..., 1], cv2.INTER_LINEAR).ravel()
 
-    for fmt in ("pmvs", "bundler", "mvstex"):
+    for fmt in ("pmvs", "bundler", "mvstex", "openmvs"):
         back = read_cameras(root / "cameras" / fmt)
         assert len(back) == len(cams), rep["steps"]["export"]
         for i, b in enumerate(back[:2]):
             name = Path(b.name).name
             own = cams[name]
             assert not b.has_distortion
-            img = root / "cameras" / fmt / (f"visualize/{i:08d}.jpg" if fmt == "pmvs" else b.name)
+            img = root / "cameras" / fmt / {"pmvs": f"visualize/{i:08d}.jpg", "openmvs": f"images/{b.name}"}.get(
+                fmt, b.name)
             a_img = cv2.imread(str(root / "photos" / name), cv2.IMREAD_GRAYSCALE).astype(np.float32)
             b_img = cv2.imread(str(img), cv2.IMREAD_GRAYSCALE).astype(np.float32)
             uv0, d0 = own.project(X, return_depth=True)

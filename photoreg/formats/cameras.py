@@ -44,12 +44,13 @@ __all__ = ["FORMATS", "write_cameras", "read_cameras", "detect_camera_format", "
 log = logging.getLogger(__name__)
 
 #: the formats ``write_cameras`` / ``read_cameras`` understand
-FORMATS = ["colmap", "colmap-bin", "metashape", "bundler", "pmvs", "opencv", "nerfstudio", "mvstex"]
+FORMATS = ["colmap", "colmap-bin", "metashape", "bundler", "pmvs", "opencv", "nerfstudio", "mvstex", "openmvs"]
 _ALIASES = {"colmap-text": "colmap", "colmap-txt": "colmap", "colmap_text": "colmap", "colmap-binary": "colmap-bin",
             "colmap_bin": "colmap-bin", "agisoft": "metashape", "photoscan": "metashape", "bundle": "bundler",
             "opencv-json": "opencv", "opencv_json": "opencv", "json": "opencv", "transforms": "nerfstudio",
-            "instant-ngp": "nerfstudio", "mvs-texturing": "mvstex", "texrecon": "mvstex", "mve": "mvstex"}
-_POINT_FORMATS = {"colmap", "colmap-bin", "bundler"}
+            "instant-ngp": "nerfstudio", "mvs-texturing": "mvstex", "texrecon": "mvstex", "mve": "mvstex",
+            "mvs": "openmvs"}
+_POINT_FORMATS = {"colmap", "colmap-bin", "bundler", "openmvs"}
 
 
 # ------------------------------------------------------------------------------------------- helpers
@@ -230,6 +231,10 @@ def write_cameras(folder_or_path, cameras: Sequence[Camera], fmt: str, *, points
         from .mvstex import write_mvstex_cameras
 
         return write_mvstex_cameras(dest, cameras, image_names=image_names, **opts)
+    if f == "openmvs":
+        from .openmvs import write_openmvs
+
+        return write_openmvs(dest, cameras, image_names=image_names, points3d=split_points(points3d), **opts)
     from .nerfstudio import write_transforms_json
 
     path = dest if dest.suffix.lower() == ".json" else dest / "transforms.json"
@@ -263,6 +268,8 @@ def detect_camera_format(path) -> str:
             return "nerfstudio"
         if (path / "cameras.xml").is_file():
             return "metashape"
+        if (path / "scene.mvs").is_file() or len(list(path.glob("*.mvs"))) == 1:
+            return "openmvs"
         xmls = sorted(path.glob("*.xml"))
         if len(xmls) == 1 and "<document" in _head(xmls[0]):
             return "metashape"
@@ -271,7 +278,7 @@ def detect_camera_format(path) -> str:
         if any(path.glob("*.cam")):
             return "mvstex"
         raise InputError("no camera files recognised in this folder (looked for COLMAP cameras/images, bundle.out, "
-                         "transforms.json, txt/ P matrices, a Metashape XML, OpenCV JSON, mvs-texturing .cam)",
+                         "transforms.json, txt/ P matrices, a Metashape XML, OpenCV JSON, mvs-texturing .cam, .mvs)",
                          path=path)
     name, suf = path.name.lower(), path.suffix.lower()
     if name in ("cameras.txt", "images.txt", "points3d.txt", "rigs.txt", "frames.txt"):
@@ -283,6 +290,8 @@ def detect_camera_format(path) -> str:
         return "bundler"
     if suf == ".cam":
         return "mvstex"
+    if suf == ".mvs" or head.startswith("MVSI"):
+        return "openmvs"
     if head.lstrip().startswith("CONTOUR"):
         return "pmvs"
     if "<document" in head or "<chunk" in head:
@@ -341,6 +350,12 @@ def read_cameras(path, fmt: str | None = None, **opts) -> list[Camera]:
         from .mvstex import read_mvstex_cameras
 
         return read_mvstex_cameras(path if path.is_dir() else path.parent, **opts)
+    if f == "openmvs":
+        from .openmvs import mvs_cameras, read_mvs
+
+        if path.is_dir():
+            path = path / "scene.mvs" if (path / "scene.mvs").is_file() else next(iter(sorted(path.glob("*.mvs"))))
+        return mvs_cameras(read_mvs(path), **opts)
     from .nerfstudio import read_transforms_json
 
     return read_transforms_json(path / "transforms.json" if path.is_dir() else path, **opts)

@@ -47,7 +47,8 @@ from .model_io import load_model, save_model
 log = logging.getLogger(__name__)
 
 STEPS = ["01_sfm", "02_seeds", "03_transfer", "04_control", "05_adjust", "06_direct", "07_export"]
-CAMERA_FORMATS = ["colmap", "colmap-bin", "metashape", "bundler", "pmvs", "opencv", "nerfstudio", "mvstex"]
+CAMERA_FORMATS = ["colmap", "colmap-bin", "metashape", "bundler", "pmvs", "opencv", "nerfstudio", "mvstex",
+                  "openmvs"]
 
 
 @dataclass
@@ -82,7 +83,7 @@ class RegisterConfig:
     search_max_seconds: float | None = 300.0
     #: SfM options (photoreg.sfm.SfMConfig fields)
     sfm: dict = field(default_factory=dict)
-    #: attribute rendered for matching ("intensity", "rgb" or "auto": intensity, else colour)
+    #: attribute rendered for matching ("intensity", "rgb" or "auto": real colour, else intensity, else grey colour)
     attribute: str = "auto"
     #: refine each registered photo directly against the scan (MI + edges) as the last step; off by
     #: default: on the synthetic grotto the feature poses are the more precise and it costs ~10 s a photo
@@ -170,8 +171,11 @@ def _read_photo(path: Path):
 
 
 def _scan_for_matching(scan, cfg: RegisterConfig) -> tuple[str, str | None]:
-    """(attribute, reason-if-unusable)."""
+    """(attribute, reason-if-unusable). ``auto``: the scan's colour when it has real colour (a scanner camera's:
+    the photos' own modality, so features match), else its intensity, else grey colour."""
     if cfg.attribute == "auto":
+        if scan.rgb is not None and _real_colour(scan.rgb):
+            return "rgb", None
         if scan.intensity is not None and np.nanmax(scan.intensity) > np.nanmin(scan.intensity):
             return "intensity", None
         if scan.rgb is not None:
@@ -182,6 +186,15 @@ def _scan_for_matching(scan, cfg: RegisterConfig) -> tuple[str, str | None]:
     if cfg.attribute == "rgb" and scan.rgb is None:
         return "rgb", "the scan has no colour"
     return cfg.attribute, None
+
+
+def _real_colour(rgb: np.ndarray) -> bool:
+    """Whether scan colours carry more than grey (files often store the intensity as R = G = B) and vary."""
+    c = np.asarray(rgb[:: max(1, len(rgb) // 100_000)], np.float32)
+    if len(c) == 0:
+        return False
+    chroma = float(np.mean(np.abs(c[:, 0] - c[:, 1]) + np.abs(c[:, 1] - c[:, 2])))
+    return chroma > 2.0 and float(c.mean(axis=1).std()) > 2.0
 
 
 def choose_seeds(model, k: int) -> list[str]:
@@ -560,12 +573,13 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         photos_rel = os.path.relpath(project.root / "photos", project.cameras_dir / "nerfstudio")
         # one pass over the photos (each read once): colours of the COLMAP points, resampled PMVS / Bundler images
         fmts = list(cfg.formats)
-        sparse = _control_points_for_export(names, cams, control) if {"colmap", "colmap-bin"} & set(fmts) else None
-        targets = {f: t for f in ("pmvs", "bundler", "mvstex")
+        sparse = (_control_points_for_export(names, cams, control)
+                  if {"colmap", "colmap-bin", "openmvs"} & set(fmts) else None)
+        targets = {f: t for f in ("pmvs", "bundler", "mvstex", "openmvs")
                    if f in fmts and (t := _resampled_cameras(f, cams)) is not None}
         resampled = _photo_pass(tmp / "cameras", names, cams, sparse, targets, project.root / "photos", say)
         if sparse is not None:
-            say(f"cameras/colmap: {len(sparse[0])} scan control points with their tracks as points3D")
+            say(f"cameras/colmap, openmvs: {len(sparse[0])} scan control points with their tracks as sparse points")
         for fmt in fmts:
             opts = {"image_dir": photos_rel} if fmt == "nerfstudio" else {}
             if fmt in ("colmap", "colmap-bin") and sparse is not None:
@@ -575,6 +589,11 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                     paths = write_cameras(tmp / "cameras" / fmt, cams, fmt, image_names=names, undistort=True)
                 elif fmt == "mvstex":  # beside its resampled photos
                     paths = write_cameras(tmp / "cameras" / fmt, targets[fmt], fmt, image_names=names)
+                elif fmt == "openmvs":  # scene.mvs naming its resampled photos in images/
+                    paths = write_cameras(tmp / "cameras" / fmt, targets[fmt], fmt,
+                                          image_names=[f"images/{n}" for n in names],
+                                          points3d=(sparse[0], sparse[1]) if sparse is not None else None,
+                                          observations=sparse[2] if sparse is not None else None)
                 elif fmt == "bundler" and fmt in targets:  # the resampled photos, in their centred cameras
                     paths = write_cameras(tmp / "cameras" / fmt, targets[fmt], fmt,
                                           image_names=[f"undistorted/{n}" for n in names])
@@ -770,19 +789,20 @@ def _control_points_for_export(names: list, cams: list, control: dict, max_px: f
 
 
 def _resampled_cameras(fmt: str, cams: list) -> list | None:
-    """The cameras PMVS, mvs-texturing and Bundler get their photos in (None: Bundler can hold the photos' own).
+    """The cameras PMVS, mvs-texturing, OpenMVS and Bundler get their photos in (None: Bundler can hold the
+    photos' own).
 
     PMVS has no lens distortion and reads its own copies of the images: the same K without distortion
-    (``visualize/NNNNNNNN.jpg``, a folder PMVS2 runs on); so does mvs-texturing (``<stem>.jpg`` beside
-    ``<stem>.cam``: the folder is its scene argument). Bundler's camera has one focal length, a
-    centred principal point and radial k1 k2 only: when a camera has more, every photo goes into a
-    distortion-free camera with f = (fx + fy) / 2 and the
-    principal point at the image centre (``undistorted/<name>``, which ``list.txt`` names).
+    (``visualize/NNNNNNNN.jpg``, a folder PMVS2 runs on); so do mvs-texturing (``<stem>.jpg`` beside
+    ``<stem>.cam``: the folder is its scene argument) and OpenMVS (``images/<name>``, named by
+    ``scene.mvs``). Bundler's camera has one focal length, a centred principal point and radial k1 k2
+    only: when a camera has more, every photo goes into a distortion-free camera with f = (fx + fy) / 2
+    and the principal point at the image centre (``undistorted/<name>``, which ``list.txt`` names).
     """
     from ..formats.bundler import bundler_from_camera
     from ..formats.pmvs import undistorted_camera
 
-    if fmt in ("pmvs", "mvstex"):  # always: PMVS reads its images in visualize/, mvs-texturing beside the .cam files
+    if fmt in ("pmvs", "mvstex", "openmvs"):  # always: none of them models lens distortion
         return [undistorted_camera(c) for c in cams]
     try:
         for c in cams:
@@ -811,9 +831,10 @@ def _photo_pass(folder: Path, names: list, cams: list, sparse, targets: dict, ph
     written: dict[str, list[Path]] = {f: [] for f in targets}
     if sparse is None and not targets:
         return written
+    where = {"pmvs": "visualize/", "mvstex": "<stem>.jpg beside <stem>.cam", "openmvs": "images/"}
     for f in targets:
         say(f"cameras/{f}: resampling {len(names)} photos into cameras {f} can hold "
-            f"({ {'pmvs': 'visualize/', 'mvstex': '<stem>.jpg beside <stem>.cam'}.get(f, 'undistorted/')})")
+            f"({where.get(f, 'undistorted/')})")
     col_sum = np.zeros((len(sparse[0]) if sparse is not None else 0, 3))
     col_n = np.zeros(len(col_sum))
     for i, n in enumerate(names):
@@ -827,7 +848,8 @@ def _photo_pass(folder: Path, names: list, cams: list, sparse, targets: dict, ph
             np.add.at(col_sum, pid, img[px[:, 1], px[:, 0], ::-1].astype(np.float64))
             np.add.at(col_n, pid, 1.0)
         for f, tcams in targets.items():
-            sub = {"pmvs": f"visualize/{i:08d}.jpg", "mvstex": f"{Path(n).stem}.jpg"}.get(f, f"undistorted/{n}")
+            sub = {"pmvs": f"visualize/{i:08d}.jpg", "mvstex": f"{Path(n).stem}.jpg", "openmvs": f"images/{n}"}.get(
+                f, f"undistorted/{n}")
             path = folder / f / sub
             ok, buf = cv2.imencode(".jpg", cams[i].undistort_image(img, tcams[i]), [cv2.IMWRITE_JPEG_QUALITY, 95])
             if not ok:
