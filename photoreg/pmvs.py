@@ -46,7 +46,7 @@ import numpy as np
 from .camera import Camera
 from .errors import InputError, ReconstructionError
 from .formats.pmvs import OrientedPoints, PatchSet, PmvsFolder, read_pmvs_folder
-from .jsonio import json_default
+from .jsonio import json_default, strict_json
 from .mesh import Mesh
 
 __all__ = ["PmvsConfig", "Association", "PmvsResult", "STUDY_PRESETS", "associate_patches", "crop_points",
@@ -693,11 +693,13 @@ def write_pmvs_outputs(result: PmvsResult, out_dir, *, name: str = "textured") -
         paths["obj"] = export_obj(result.textured.mesh, out / f"{name}.obj")
         paths["glb"] = export_glb(result.textured.mesh, out / f"{name}.glb")
     if result.study:
-        paths["study"] = atomic_write(out / "study.json", json.dumps(result.study, indent=2, default=json_default))
+        paths["study"] = atomic_write(out / "study.json", json.dumps(strict_json(result.study), indent=2,
+                                                                        default=json_default))
         for k, (render, photo, mask) in result.renders.items():
             img = np.concatenate([photo, np.where(mask[..., None], render, 0.3 * photo)], axis=1)
             ok, buf = cv2.imencode(".png", np.clip(img[..., ::-1], 0, 255).astype(np.uint8))
             if ok:
                 paths[f"heldout_{k}"] = atomic_write(out / f"heldout_{k}.png", buf.tobytes())
-    paths["report"] = atomic_write(out / "report.json", json.dumps(result.report, indent=2, default=json_default))
+    paths["report"] = atomic_write(out / "report.json", json.dumps(strict_json(result.report), indent=2,
+                                                                     default=json_default))
     return paths

@@ -104,26 +104,34 @@ def write_report(project: Project, report: dict, *, photos_dir: Path, scan_loade
         h.append("<h2>Skipped</h2><ul>" + "".join(
             f"<li><b>{html.escape(k)}</b>: {html.escape(str(v))}</li>" for k, v in report["skipped"].items())
             + "</ul>")
+    if (rd / "manual_control_points.csv").is_file():
+        h.append("<p>Manual control points, each with its residual under the final camera and whether it was used: "
+                 "<a href='manual_control_points.csv'>manual_control_points.csv</a>.</p>")
     if report.get("ground_truth"):
         med = report["ground_truth"].get("median", {})
         h.append("<h2>Against ground truth</h2><p>" + ", ".join(
             f"median {html.escape(k)} = {v:.4g}" for k, v in med.items()) + "</p>")
-    h.append("<h2>Photos</h2><table><tr><th>photo</th><th>f (px)</th><th>k1</th><th>control</th>"
-             "<th>RMSE (px)</th><th>manual points: n, RMSE / max (px)</th>"
-             "<th>σ centre (mm)</th><th>σ angles (°)</th><th>overlay</th><th>residuals</th></tr>")
+    h.append("<h2>Photos</h2><table><tr><th>photo</th><th>f (px)</th><th>k1</th><th>control (outliers)</th>"
+             "<th>RMSE of the inliers (px)</th><th>manual points used: n, RMSE / max (px)</th>"
+             "<th>σ centre, own resection (mm)</th><th>σ angles, own resection (°)</th><th>overlay</th>"
+             "<th>residuals</th></tr>")
     for name, cam, d, ov, hist in rows:
-        sc = d.get("std_center_m")
+        sc = d.get("std_center_m")  # lists read back from JSON hold null where a figure is undefined
         sa = d.get("std_angles_deg")
+        sc = np.asarray(sc, float) if sc else None
+        sa = np.asarray(sa, float) if sa else None
         man = (f"{d['manual_control_points']}: {d['manual_rmse_px']:.2f} / {d['manual_max_px']:.2f}"
                if d.get("manual_control_points") else "")
         h.append(
             f"<tr><td>{html.escape(name)}</td><td>{cam.fx:.2f}</td><td>{cam.dist[0]:+.4f}</td>"
-            f"<td>{d.get('control_points', '')}</td><td>{d.get('control_rmse_px', float('nan')):.3f}</td>"
-            f"<td>{man}</td><td>{np.linalg.norm(sc) * 1000:.2f}</td>" if sc else
+            f"<td>{d.get('control_points', '')} ({d.get('control_outliers', 0)})</td>"
+            f"<td>{d.get('control_rmse_px', float('nan')):.3f}</td>"
+            f"<td>{man}</td><td>{np.linalg.norm(sc) * 1000:.2f}</td>" if sc is not None else
             f"<tr><td>{html.escape(name)}</td><td>{cam.fx:.2f}</td><td>{cam.dist[0]:+.4f}</td>"
-            f"<td>{d.get('control_points', '')}</td><td>{d.get('control_rmse_px', float('nan')):.3f}</td>"
+            f"<td>{d.get('control_points', '')} ({d.get('control_outliers', 0)})</td>"
+            f"<td>{d.get('control_rmse_px', float('nan')):.3f}</td>"
             f"<td>{man}</td><td></td>")
-        h.append(f"<td>{np.max(sa):.4f}</td>" if sa else "<td></td>")
+        h.append(f"<td>{np.max(sa):.4f}</td>" if sa is not None else "<td></td>")
         h.append(f"<td>{f'<img src={ov!r}>' if ov else ''}</td><td>{f'<img src={hist!r}>' if hist else ''}</td></tr>")
     h.append("</table>")
     out = rd / "report.html"

@@ -968,57 +968,81 @@ def _dist_ok(cam: Camera, uv) -> bool:
 
 
 # =============================================================================== control points, overlay
-def read_control_points(path) -> tuple[np.ndarray, np.ndarray]:
+def read_control_points(path, *, labels: bool = False):
     """A CSV of manual control points: columns ``u,v,X,Y,Z`` (pixels, world metres), header optional.
 
-    Extra columns (e.g. a name first) are allowed when a header names u, v, X, Y, Z. Returns
-    ``(uv (N, 2), xyz (N, 3))``.
+    Extra columns (e.g. a name first) are allowed when a header names u, v, X, Y, Z; a ``name`` / ``id`` /
+    ``label`` / ``point`` column labels the points. Comma, semicolon (then decimal commas are read), tab or
+    space separated; a UTF-8 byte-order mark (Excel's "CSV UTF-8") is ignored. Returns ``(uv (N, 2),
+    xyz (N, 3))``, and with ``labels`` also each point's label (its name, else ``line N``).
     """
     import csv
     from pathlib import Path
 
     path = Path(path)
     try:
-        text = path.read_text()
-    except OSError as e:
-        raise InputError(f"cannot read control points: {e.strerror}", path=path) from None
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"cannot read control points: {getattr(e, 'strerror', None) or e}", path=path) from None
     # (line number in the file, row), blank and # comment lines left out
     lines = [(i, ln) for i, ln in enumerate(text.splitlines(), start=1)
              if ln.strip() and not ln.lstrip().startswith("#")]
     delim = ","
     if lines:
-        try:
-            delim = csv.Sniffer().sniff(lines[0][1], delimiters=",;\t ").delimiter
-        except csv.Error:
-            pass
-    rows = [(i, r) for (i, _), r in zip(lines, csv.reader((ln for _, ln in lines), delimiter=delim))]
-    if delim != ",":  # semicolon / tab files (European locales) may use decimal commas
+        first = lines[0][1]
+        if ";" in first:  # European locales: ';' separates and ',' is the decimal mark
+            delim = ";"
+        elif "\t" in first:
+            delim = "\t"
+        elif "," not in first:
+            delim = " "
+    rows = [(i, [v.strip() for v in r if v.strip() != ""] if delim == " " else [v.strip() for v in r])
+            for (i, _), r in zip(lines, csv.reader((ln for _, ln in lines), delimiter=delim,
+                                                   skipinitialspace=True))]
+    if delim != ",":
         rows = [(i, [v.replace(",", ".") for v in r]) for i, r in rows]
+    rows = [(i, r[:-1] if r and r[-1] == "" else r) for i, r in rows]  # a trailing separator
     if not rows:
         raise InputError("no control points (expected CSV columns u,v,X,Y,Z)", path=path)
     cols = [0, 1, 2, 3, 4]
+    name_col = None
     head = [c.strip().lower() for c in rows[0][1]]
-    try:
-        [float(v) for v in rows[0][1][:5]]
-    except ValueError:
+
+    def numeric(r):
+        try:
+            [float(v) for v in r]
+            return True
+        except ValueError:
+            return False
+
+    if not numeric(rows[0][1]):
         want = ["u", "v", "x", "y", "z"]
         missing = [w for w in want if w not in head]
         if missing:
-            raise InputError(f"header {rows[0][1]} lacks column(s) {', '.join(missing)}; expected u,v,X,Y,Z",
-                             path=path) from None
+            raise InputError(f"line {rows[0][0]}: {rows[0][1]} is neither 5 numbers u,v,X,Y,Z nor a header naming "
+                             f"them (it lacks column(s) {', '.join(missing)}); with a name column, give a header "
+                             "such as name,u,v,X,Y,Z", path=path) from None
         cols = [head.index(w) for w in want]
+        name_col = next((head.index(k) for k in ("name", "id", "label", "point") if k in head), None)
         rows = rows[1:]
+    elif len(rows[0][1]) != 5:
+        raise InputError(f"line {rows[0][0]}: {len(rows[0][1])} numbers without a header; which are u,v,X,Y,Z is "
+                         "ambiguous: add a header such as id,u,v,X,Y,Z", path=path)
     if not rows:
         raise InputError("no control points: the file has a header only (expected rows u,v,X,Y,Z)", path=path)
-    data = []
+    data, names = [], []
     for i, r in rows:
         try:
-            data.append([float(r[c]) for c in cols])
+            vals = [float(r[c]) for c in cols]
         except (ValueError, IndexError):
             raise InputError(f"line {i}: expected 5 numbers u,v,X,Y,Z, got {r}", path=path) from None
+        if not np.isfinite(vals).all():
+            raise InputError(f"line {i}: NaN or infinite value in {r}", path=path)
+        data.append(vals)
+        names.append(r[name_col] if name_col is not None and name_col < len(r) and r[name_col] else f"line {i}")
     a = np.array(data, dtype=np.float64).reshape(-1, 5)
-    if not np.isfinite(a).all():
-        raise InputError("control points contain NaN or infinite values", path=path)
+    if labels:
+        return a[:, :2].copy(), a[:, 2:].copy(), names
     return a[:, :2].copy(), a[:, 2:].copy()
 
 

@@ -258,3 +258,8 @@ def test_register_control_point_files_are_checked_before_sfm(tmp_path, shared_da
     (proj / "control_points" / "IMG_0001.csv").write_text("u,v,X,Y\n1,2,3,4\n")
     r = _cli("register", str(proj))
     assert r.returncode == 2 and "lacks column(s) z" in r.stderr, r.stderr
+    rows = "".join(f"p{i},{10 + i},{20 + i},1,2,3\n" for i in range(6)) + "typo,70.5,20,1,2,3\n"
+    (proj / "control_points" / "IMG_0001.csv").write_text("name,u,v,X,Y,Z\n" + rows)  # the photo is 64 × 64
+    (proj / "control_points" / "notes.txt").write_text("picked in CloudCompare\n")  # passed over
+    r = _cli("register", str(proj))
+    assert r.returncode == 2 and "typo: pixel (70.5, 20) is outside the 64×64 photo" in r.stderr, r.stderr

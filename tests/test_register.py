@@ -270,8 +270,9 @@ def _click_control_points(root: Path, name: str, n: int, rng, wrong: int | None 
         d = np.minimum(d, np.linalg.norm(pts - pts[j], axis=1))
     X = scan.xyz[r.index[ys[pick][chosen], xs[pick][chosen]]]
     uv = cam.project(X) + rng.normal(0, 0.5, (len(X), 2))
-    if wrong is not None:
-        uv[wrong] += [40.0, -25.0]
+    if wrong is not None:  # 47 px towards the image centre (a click outside the photo is an input error)
+        c = np.array([cam.width / 2.0, cam.height / 2.0])
+        uv[wrong] += 47.0 * (c - uv[wrong]) / np.linalg.norm(c - uv[wrong])
     (root / "control_points").mkdir(exist_ok=True)
     rows = ["name,u,v,X,Y,Z"] + [f"p{i},{a[0]:.2f},{a[1]:.2f},{b[0]:.4f},{b[1]:.4f},{b[2]:.4f}"
                                  for i, (a, b) in enumerate(zip(uv, X))]
@@ -279,25 +280,36 @@ def _click_control_points(root: Path, name: str, n: int, rng, wrong: int | None 
     return len(rows) - 1
 
 
-def test_manual_control_points_register_photos_the_scan_intensity_does_not_match(tmp_path):
-    """The scan's intensity deliberately unlike the photos (``intensity_mode="nonmonotone"``, as in the direct
-    refinement's tests): SIFT between a photo and the scan's render finds nothing (on the 12-photo scene every seed
-    candidate tried failed, station panorama and search, about a minute each, before manual points were read).
-    With 12 clicked points on each of two photos, one click 47 px off, those photos seed the SfM model's
+@pytest.fixture(scope="module")
+def unlike_grotto(tmp_path_factory):
+    """The grotto with a scan intensity deliberately unlike the photos (``intensity_mode="nonmonotone"``, as in
+    the direct refinement's tests: bright albedo folds back to dark intensity) and the scanner camera's colour."""
+    from photoreg.synthetic import make_grotto
+
+    root = tmp_path_factory.mktemp("unlike") / "project"
+    make_grotto(0, n_photos=N_PHOTOS, scale=0.5, intensity_mode="nonmonotone", scan_colour=True).save(root)
+    return root
+
+
+def test_manual_control_points_register_photos_the_scan_intensity_does_not_match(unlike_grotto, tmp_path):
+    """Matched on the intensity, SIFT between a photo and the scan's render finds nothing (on the 12-photo scene
+    every seed candidate tried failed, station panorama and search, about a minute each, before manual points were
+    read). With 12 clicked points on each of two photos, one click 47 px off, those photos seed the SfM model's
     transfer and every photo is registered.
 
     Measured on the 12-photo scene: 12/12, median 0.047° / 2.2 mm, 43 s after SfM (with the direct step on:
     0.074° / 4.8 mm, so it stays off); here 7 photos."""
     from photoreg.pipeline.register import RegisterConfig, register_project
-    from photoreg.synthetic import make_grotto
 
     root = tmp_path / "unlike"
-    make_grotto(0, n_photos=N_PHOTOS, scale=0.5, intensity_mode="nonmonotone").save(root)
+    shutil.copytree(unlike_grotto, root)
     rng = np.random.default_rng(5)
     names = ["IMG_0002.jpg", "IMG_0006.jpg"]
     _click_control_points(root, names[0], 12, rng, wrong=3)
     _click_control_points(root, names[1], 12, rng)
-    rep = register_project(root, config=RegisterConfig(seeds=2, formats=["colmap"]), ground_truth=_gt(root))
+    rep = register_project(root, config=RegisterConfig(seeds=2, formats=["colmap"], attribute="intensity"),
+                           ground_truth=_gt(root))
+    assert rep["matching_attribute"] == "intensity"
     ev = rep["ground_truth"]
     assert ev["registered"] == N_PHOTOS, rep["skipped"]
     assert sorted(rep["steps"]["seeds"]["located"]) == names  # the clicked photos are the seeds
@@ -312,6 +324,24 @@ def test_manual_control_points_register_photos_the_scan_intensity_does_not_match
     assert "manual points" in (root / "report" / "report.html").read_text()
     rows = (root / "report" / "manual_control_points.csv").read_text().splitlines()
     assert rows[0] == "photo,file,point,u,v,X,Y,Z,residual_px,used" and len(rows) == 25
-    wrong = [r.split(",") for r in rows[1:] if r.split(",")[2] == "4" and r.startswith(names[0])][0]
+    wrong = [r.split(",") for r in rows[1:] if r.split(",")[2] == "p3" and r.startswith(names[0])][0]
     assert wrong[1] == "IMG_0002.csv" and wrong[-1] == "0" and float(wrong[-2]) > 20  # the click 47 px off
     assert sum(r.endswith(",1") for r in rows[1:]) == 23
+    rejected = rep["steps"]["control"]["manual_rejected"][names[0]]
+    assert len(rejected) == 1 and rejected[0].startswith("p3 (")
+
+
+def test_scan_colour_is_matched_when_the_intensity_is_unlike_the_photos(unlike_grotto, tmp_path):
+    """``attribute = "auto"`` takes a scan's real colour (a scanner camera's: the photos' own modality) over its
+    intensity. The option was ignored before (every render was the intensity), so this scene failed every seed.
+
+    Measured on the 12-photo scene: 12/12, median 0.016° / 2.2 mm, 106 s with SfM."""
+    from photoreg.pipeline.register import RegisterConfig, register_project
+
+    root = tmp_path / "colour"
+    shutil.copytree(unlike_grotto, root)
+    rep = register_project(root, config=RegisterConfig(seeds=2, formats=["colmap"]), ground_truth=_gt(root))
+    assert rep["matching_attribute"] == "rgb"
+    ev = rep["ground_truth"]
+    assert ev["registered"] == N_PHOTOS, rep["skipped"]
+    assert ev["median"]["rotation_deg"] < 0.05 and ev["median"]["centre_m"] < 0.005, ev["median"]

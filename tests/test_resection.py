@@ -491,3 +491,27 @@ def test_control_point_csv_with_semicolons_and_decimal_commas(tmp_path):
     p.write_text("name,u,v,X,Y,Z\nA,10.5,20.25,1.5,2,3.25\n")
     uv, xyz = read_control_points(p)
     assert np.allclose(uv, [[10.5, 20.25]]) and np.allclose(xyz, [[1.5, 2, 3.25]])
+
+
+def test_control_point_csv_forms_a_new_user_tried(tmp_path):
+    """Semicolons without a header, Excel's UTF-8 byte-order mark, a trailing separator, labels from a name
+    column; six numbers without a header are refused (one was silently read as u = the point number)."""
+    from photoreg.resection import read_control_points
+
+    p = tmp_path / "cp.csv"
+    p.write_text("117,18;98,69;-0,5;1,2;3,4\n120;100;1;2;3;\n")
+    uv, xyz, lab = read_control_points(p, labels=True)
+    assert np.allclose(uv, [[117.18, 98.69], [120, 100]]) and np.allclose(xyz[0], [-0.5, 1.2, 3.4])
+    assert lab == ["line 1", "line 2"]
+    p.write_text("\ufeffname,u,v,X,Y,Z\nwindow sill,1,2,3,4,5\n", encoding="utf-8")
+    uv, xyz, lab = read_control_points(p, labels=True)
+    assert np.allclose(uv, [[1, 2]]) and lab == ["window sill"]
+    p.write_text("1,117.18,98.69,1,2,3\n")
+    with pytest.raises(InputError, match="line 1: 6 numbers without a header"):
+        read_control_points(p)
+    p.write_text("p1,1,2,3,4,5\n")
+    with pytest.raises(InputError, match="name,u,v,X,Y,Z"):
+        read_control_points(p)
+    p.write_text("u,v,X,Y,Z\n1,2,3,4,5\n1,2,nan,4,5\n")
+    with pytest.raises(InputError, match="line 3: NaN"):
+        read_control_points(p)

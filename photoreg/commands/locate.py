@@ -26,6 +26,7 @@ import numpy as np
 
 from ..cli import register
 from ..errors import InputError
+from ..jsonio import strict_json
 
 log = logging.getLogger(__name__)
 
@@ -97,6 +98,10 @@ def run(args) -> int:
     if res is not None and res.report.get("locate", {}).get("features_failed"):
         print(f"{args.image.name}: pose from the control points only; features: "
               f"{res.report['locate']['features_failed']}")
+        if init is None and intrinsics is None:
+            print("  warning: no --intrinsics: the focal length comes from the control points alone and the lens "
+                  "distortion is taken as zero (k1 = 0); give --intrinsics (e.g. the camera of a registered photo "
+                  "of the same lens) for a precise pose")
     direct = None
     if args.refine == "direct":
         from ..refine import refine_direct
@@ -114,6 +119,10 @@ def run(args) -> int:
         elif res.n_inliers < 50:  # weak feature support: the direct optimum is the better estimate
             res.camera = direct.camera
             res.report["direct"] = direct.to_dict()
+            res.method = "direct"  # the figures written are the direct optimum's
+            res.std_center = np.asarray(direct.std_center, float)
+            res.std_angles_deg = np.asarray(direct.std_angles_deg, float)
+            res.std_focal_px = float(getattr(direct, "std_focal_px", np.nan))
         else:  # well-supported features are more precise (measured on the grotto): direct is a check only
             print(f"  kept the feature-based pose ({res.n_inliers} inliers); the direct optimum is "
                   f"{direct.rotation_change_deg:.3f}° / {direct.center_change * 1000:.1f} mm from it")
@@ -124,12 +133,12 @@ def run(args) -> int:
     cam_d = cam.to_dict()
     cam_d.update(center=cam.center.tolist(), std_center_m=res.std_center.tolist(),
                  std_angles_deg=res.std_angles_deg.tolist(), std_focal_px=res.std_focal_px)
-    _atomic(out / "camera.json", json.dumps(cam_d, indent=2) + "\n")
+    _atomic(out / "camera.json", json.dumps(strict_json(cam_d), indent=2) + "\n")
     rep = {"image": str(args.image), "scan": str(args.scan), "method": res.method, "planar": res.planar,
            "n_inliers": res.n_inliers, "n_correspondences": len(res.inliers), "rmse_px": res.rmse_px,
            "std_center_m": res.std_center.tolist(), "std_angles_deg": res.std_angles_deg.tolist(),
            "std_focal_px": res.std_focal_px, "report": res.report}
-    _atomic(out / "report.json", json.dumps(rep, indent=2, default=_jsonable) + "\n")
+    _atomic(out / "report.json", json.dumps(strict_json(rep), indent=2, default=_jsonable) + "\n")
     lines = ["u,v,X,Y,Z,residual_px,inlier"]
     for (u, v), (x, y, z), e, i in zip(res.points2d, res.points3d, res.residuals, res.inliers):
         lines.append(f"{u:.4f},{v:.4f},{x:.6f},{y:.6f},{z:.6f},{e:.4f},{int(i)}")
@@ -140,6 +149,12 @@ def run(args) -> int:
         raise InputError("cannot encode the overlay PNG", path=out / "overlay.png")
     _atomic(out / "overlay.png", buf.tobytes())
     c = cam.center
+    if "direct" in res.report:  # the direct optimum replaced the feature / control-point pose
+        print(f"{args.image.name}: pose from the direct refinement: {direct.summary()}")
+        sd = np.asarray(direct.std_center, float)
+        print(f"  centre {c[0]:.4f} {c[1]:.4f} {c[2]:.4f} m (σ {np.linalg.norm(sd) * 1000:.1f} mm), "
+              f"written to {out}/camera.json")
+        return 0
     print(f"{args.image.name}: {res.summary()}")
     print(f"  centre {c[0]:.4f} {c[1]:.4f} {c[2]:.4f} m (σ {np.linalg.norm(res.std_center) * 1000:.1f} mm), "
           f"written to {out}/camera.json")
@@ -153,9 +168,9 @@ def _write_direct_only(args, direct) -> int:
     d = cam.to_dict()
     d.update(center=cam.center.tolist(), std_center_m=np.asarray(direct.std_center).tolist(),
              std_angles_deg=np.asarray(direct.std_angles_deg).tolist(), method="direct")
-    _atomic(out / "camera.json", json.dumps(d, indent=2) + "\n")
-    _atomic(out / "report.json", json.dumps({"image": str(args.image), "direct": direct.to_dict()}, indent=2,
-                                            default=_jsonable) + "\n")
+    _atomic(out / "camera.json", json.dumps(strict_json(d), indent=2) + "\n")
+    doc = strict_json({"image": str(args.image), "direct": direct.to_dict()})
+    _atomic(out / "report.json", json.dumps(doc, indent=2, default=_jsonable) + "\n")
     print(f"  written to {out}/camera.json")
     return 0
 

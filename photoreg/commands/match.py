@@ -18,6 +18,7 @@ from ..cli import register
 from ..errors import InputError
 from ..formats import read_image
 from ..formats.cameras import atomic_write
+from ..jsonio import strict_json
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +80,7 @@ def run(args) -> int:
     atomic_write(out / "matches.csv", matches_csv(m))
     summary = {"image_a": str(args.image_a), "image_b": str(args.image_b), **m.to_dict(),
                "config": dataclasses.asdict(cfg)}
-    atomic_write(out / "matches.json", json.dumps(summary, indent=2, default=float) + "\n")
+    atomic_write(out / "matches.json", json.dumps(strict_json(summary), indent=2, default=float) + "\n")
     draw_matches(img_a, img_b, m, out / "matches.png")
     if len(m) == 0:
         print(f"no matches: {m.reason}")

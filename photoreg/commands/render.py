@@ -23,6 +23,7 @@ import numpy as np
 
 from ..cli import register
 from ..errors import InputError
+from ..jsonio import strict_json
 
 log = logging.getLogger(__name__)
 
@@ -162,7 +163,8 @@ def run(args) -> int:
             "coverage": r.coverage, "camera": None if camera is None else camera.to_dict(),
             "station": None if r.station is None else np.asarray(r.station).tolist(),
             "stats": {k: (float(v) if isinstance(v, float | np.floating) else v) for k, v in r.stats.items()}}
-    _atomic(out / f"{stem}.json", lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=2, default=str)))
+    _atomic(out / f"{stem}.json", lambda tmp: Path(tmp).write_text(json.dumps(strict_json(meta), indent=2,
+                                                                                  default=str)))
     log.info("wrote %s/%s{.png,_depth.tiff,_index.npy,_mask.png,.json}: coverage %.1f %%", out, stem,
              100 * r.coverage)
     return 0

@@ -28,6 +28,7 @@ from pathlib import Path
 
 from ..cli import register
 from ..errors import InputError
+from ..jsonio import strict_json
 
 log = logging.getLogger("photoreg.texture")
 _IMG_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".JPG", ".JPEG", ".PNG", ".TIF", ".TIFF")
@@ -149,7 +150,7 @@ def run(args) -> int:
         if holdout is not None:
             m = heldout_metrics(res.mesh, holdout[0], holdout[1])
             report["heldout"] = {"view": holdout[0].name, **m}
-        (tmp / "report.json").write_text(json.dumps(report, indent=1, default=float))
+        (tmp / "report.json").write_text(json.dumps(strict_json(report), indent=1, default=float))
         new = {f.name for f in tmp.iterdir()}
         for f in sorted(tmp.iterdir(), key=lambda p: p.name == "report.json"):
             os.replace(f, out / f.name)

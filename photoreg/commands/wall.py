@@ -35,6 +35,7 @@ from pathlib import Path
 from ..cli import register
 from ..errors import InputError
 from ..formats import read_image
+from ..jsonio import strict_json
 
 log = logging.getLogger("photoreg.wall")
 
@@ -207,7 +208,7 @@ def write_outputs(res, out: Path, *, name: str = "wall", glb: bool = True, t0: f
             export_glb(res.mesh, tmp / f"{name}.glb")
         if t0 is not None:
             rep["times_s"]["export"] = round(time.perf_counter() - t0 - rep["times_s"]["total"], 3)
-        (tmp / "report.json").write_text(json.dumps(rep, indent=1, default=float))
+        (tmp / "report.json").write_text(json.dumps(strict_json(rep), indent=1, default=float))
         for f in sorted(tmp.iterdir(), key=lambda q: q.name == "report.json"):
             os.replace(f, out / f.name)
     finally:

@@ -31,6 +31,7 @@ from pathlib import Path
 
 from ..errors import InputError
 from ..jsonio import json_default as _json_default
+from ..jsonio import strict_json
 
 log = logging.getLogger(__name__)
 
@@ -92,11 +93,11 @@ class Project:
         files = sorted(p for p in d.iterdir() if p.suffix.lower() in MESH_SUFFIXES) if d.is_dir() else []
         return files[0] if files else None
 
-    def control_point_files(self, photos: list[Path]) -> dict[str, Path]:
+    def control_point_files(self, photos: list[Path], say=None) -> dict[str, Path]:
         """Manual control points per photo: ``control_points/<photo name or stem>.csv`` ({photo name: file}).
 
-        A file that names no photo is an error (a typo would otherwise be ignored silently), and so is a
-        photo with two files."""
+        A CSV that names no photo is an error (a typo would otherwise be ignored silently), and so is a
+        photo with two files; other files (notes, a README) are passed over with a note."""
         d = self.root / "control_points"
         if not d.is_dir():
             return {}
@@ -109,8 +110,8 @@ class Project:
             if f.name.startswith(".") or not f.is_file():
                 continue
             if f.suffix.lower() != ".csv":
-                raise InputError("expected CSV files named after the photos (IMG_0001.csv: rows u,v,X,Y,Z)",
-                                 path=f, field="control_points")
+                (say or log.info)(f"control_points/{f.name}: not a .csv file, not read")
+                continue
             name = by_key.get(f.stem.lower())
             if name is None:
                 raise InputError(f"names no photo in photos/ (expected <photo name>.csv, e.g. "
@@ -182,7 +183,7 @@ def run_step(project: Project, name: str, fn: Callable[[Path], dict], *, fingerp
         summary = fn(tmp) or {}
         record = {"step": name, "fingerprint": fingerprint_, "seconds": round(time.perf_counter() - t0, 3),
                   "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "summary": summary}
-        (tmp / "step.json").write_text(json.dumps(record, indent=2, default=_json_default))
+        (tmp / "step.json").write_text(json.dumps(strict_json(record), indent=2, default=_json_default))
         if final.exists():
             old = project.work / f".{name}.old-{os.getpid()}"
             os.replace(final, old)
@@ -210,5 +211,5 @@ def write_json_atomic(path: Path, data) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=2, default=_json_default))
+    tmp.write_text(json.dumps(strict_json(data), indent=2, default=_json_default, allow_nan=False))
     os.replace(tmp, path)

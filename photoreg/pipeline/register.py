@@ -225,10 +225,11 @@ def choose_seeds(model, k: int) -> list[str]:
     return chosen + [n for n in order if n not in chosen]
 
 
-def _locate_config(cfg: RegisterConfig):
+def _locate_config(cfg: RegisterConfig, attribute: str = "intensity"):
     from ..resection import LocateConfig, ResectionConfig
 
-    return LocateConfig(resection=ResectionConfig(threshold_px=3.0, refine_pp=cfg.refine_principal_point))
+    return LocateConfig(resection=ResectionConfig(threshold_px=3.0, refine_pp=cfg.refine_principal_point),
+                        attribute=attribute)
 
 
 def _resection_record(res) -> dict:
@@ -298,7 +299,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
             say(f"skipping {p.name}: {why}")
     if not readable:
         raise InputError("none of the photos can be read", path=project.root / "photos")
-    manual, manual_files = _manual_control_points(project, photos, readable, say)
+    manual, manual_labels, manual_digests = _manual_control_points(project, photos, readable, say)
 
     _scan_cache: dict = {}
 
@@ -338,6 +339,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
             log.info("SfM did not register %s: %s", n, why)
 
     _attribute, no_match_reason = _scan_for_matching(scan(), cfg)
+    cfg_d["attribute"] = _attribute  # what "auto" resolved to: the steps from the seeds on depend on it
 
     # ---- 02 seeds
     def step_seeds(tmp: Path) -> dict:
@@ -348,13 +350,16 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         sc = scan()
         auto = choose_seeds(model, cfg.seeds) if model is not None else [p.name for p in readable]
         in_model = [n for n in manual if model is None or n in model.cameras]
+        if model is not None and len(in_model) == 1:
+            say(f"only {in_model[0]} has manual control points: two photos in the SfM model are needed to carry it "
+                "into the scan frame; the automatic seeds make up the second")
         # photos with manual control points are the seeds; the automatic ones only make up a shortfall
         candidates = in_model + ([n for n in auto if n not in manual] if len(in_model) < 2 or model is None else [])
         want = max(cfg.seeds, len(in_model)) if model is not None else len(candidates)
         max_fail = cfg.seed_tries or max(4, cfg.seeds + 1)
         located, tried = {}, {}
         use_station = cfg.seed_start == "station" or (cfg.seed_start == "auto" and sc.station is not None)
-        lcfg = dataclasses.replace(_locate_config(cfg), search_max_seconds=cfg.search_max_seconds)
+        lcfg = dataclasses.replace(_locate_config(cfg, _attribute), search_max_seconds=cfg.search_max_seconds)
         for name in candidates:
             if len(located) >= want:
                 break
@@ -394,8 +399,8 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
             if loc.get("features_failed"):
                 rec["features_failed"] = loc["features_failed"]
             located[name] = rec
-            say(f"  {name}: {res.summary()}"
-                + (f" (from the control points only: {loc['features_failed']})" if loc.get("features_failed") else ""))
+            say(f"  {name}: {res.summary()}" + (" (from the control points only: features found no match)"
+                                                 if loc.get("features_failed") else ""))
         write_json_atomic(tmp / "seeds.json", {"located": located, "failed": tried})
         if not located:
             hint = ("" if manual else "If features do not match between the photos and the scan's "
@@ -405,7 +410,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                                     "photo: " + "; ".join(f"{k}: {v}" for k, v in tried.items()))
         return {"located": sorted(located), "failed": tried}
 
-    inputs = inputs + manual_files
+    cfg_d["control_points"] = manual_digests  # by content: touching a file (or saving it unchanged) redoes nothing
     fp = fingerprint(inputs, root=project.root, config=cfg_d)
     seeds_summary, _ = run_step(project, "02_seeds", step_seeds, fingerprint_=fp)
     seeds = json.loads((project.step_dir("02_seeds") / "seeds.json").read_text())["located"]
@@ -460,14 +465,17 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
             try:
                 if mcp is not None:  # the user's points first: features from their pose, or the points alone
                     res = locate_photo(img, sc, intrinsics=init, mesh=mesh(), control_points=mcp,
-                                       config=_locate_config(cfg))
+                                       config=_locate_config(cfg, _attribute))
                 elif init is not None:
-                    res = locate_photo(img, sc, init=init, mesh=mesh(), config=_locate_config(cfg))
+                    res = locate_photo(img, sc, init=init, mesh=mesh(), config=_locate_config(cfg, _attribute))
                 else:
-                    say(f"  {name} is not in the SfM model: automatic viewpoint search against the scan (can take "
-                        "minutes; set search_unplaced = false to skip such photos)")
+                    why = ("the SfM model is not in the scan frame (fewer than 2 seeds located)"
+                           if model is not None and name in model.cameras else f"{name} is not in the SfM model")
+                    say(f"  {name}: {why}: automatic viewpoint search against the scan (can take minutes; set "
+                        "search_unplaced = false to skip such photos)")
                     intr = moved.intrinsics.get(name) if moved is not None else None
-                    lcfg = dataclasses.replace(_locate_config(cfg), search_max_seconds=cfg.search_max_seconds)
+                    lcfg = dataclasses.replace(_locate_config(cfg, _attribute),
+                                               search_max_seconds=cfg.search_max_seconds)
                     res = locate_photo(img, sc, intrinsics=intr, mesh=mesh(), search=True,
                                        station=sc.station is not None, config=lcfg)
             except RegistrationError as e:
@@ -487,15 +495,20 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                 from ..resection import reprojection_errors
 
                 e = reprojection_errors(res.camera, *mcp)
-                ok = np.isfinite(e) & (e <= _locate_config(cfg).control_threshold_px)
+                ok = np.isfinite(e) & (e <= _locate_config(cfg, _attribute).control_threshold_px)
                 extra = {"uv_manual": mcp[0][ok], "xyz_manual": mcp[1][ok]}
                 uv, X = np.concatenate([uv, mcp[0][ok]]), np.concatenate([X, mcp[1][ok]])
             np.savez_compressed(tmp / f"{name}.npz", uv=uv, xyz=X, **extra)
             out[name] = _resection_record(res)
             rep[name] = {"ok": True, "control": int(len(uv)), "rmse_px": float(res.rmse_px)}
             if mcp is not None:
-                rep[name].update(manual=int(len(extra["uv_manual"])), manual_rejected=int(len(mcp[0]) - len(
-                    extra["uv_manual"])), features_failed=res.report["locate"].get("features_failed"))
+                lab = manual_labels[name][1]
+                rejected = [f"{lab[k]} ({e[k]:.1f} px)" for k in np.flatnonzero(~ok)]
+                rep[name].update(manual=int(ok.sum()), manual_rejected=rejected,
+                                 features_failed=res.report["locate"].get("features_failed"))
+                if rejected:
+                    say(f"  {name}: {len(rejected)} of {len(ok)} manual points disagree with the pose and are not "
+                        f"used: {', '.join(rejected)} ({manual_labels[name][0]})")
             shutil.copy2(tmp / f"{name}.npz", partial / f"{name}.npz")
             write_json_atomic(done, {"report": rep[name], "located": out[name]})
             say(f"  control {name}: {len(uv)} points, RMSE {res.rmse_px:.3f} px"
@@ -503,7 +516,10 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         if progress:
             progress(len(names), len(names), "")
         write_json_atomic(tmp / "control.json", {"located": out, "report": rep})
-        return {"with_control": sorted(out), "failed": {k: v["reason"] for k, v in rep.items() if not v["ok"]}}
+        # photos without control of their own may still be registered (through the SfM model's tie points)
+        return {"with_control": sorted(out),
+                "without_control": {k: v["reason"] for k, v in rep.items() if not v["ok"]},
+                "manual_rejected": {k: v["manual_rejected"] for k, v in rep.items() if v.get("manual_rejected")}}
 
     control_summary, _ = run_step(project, "04_control", step_control, fingerprint_=fp)
     for stale in project.work.glob(".04_control.partial-*"):  # the step is published: its checkpoints go
@@ -558,7 +574,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
 
     for p in readable:
         if p.name not in final_cams:
-            why = (control_summary.get("failed", {}).get(p.name)
+            why = (control_summary.get("without_control", control_summary.get("failed", {})).get(p.name)
                    or (model.unregistered.get(p.name) if model is not None else None) or "not oriented")
             skipped[p.name] = why
 
@@ -611,6 +627,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
     _publish(project, project.step_dir("07_export") / "cameras", project.cameras_dir)
 
     report = {"project": str(project.root), "scan": scan_path.name, "photos": len(photos),
+              "matching_attribute": _attribute,
               "registered": sorted(final_cams), "skipped": skipped, "steps": {
                   "sfm": sfm_summary, "seeds": seeds_summary, "transfer": _brief(transfer_summary),
                   "control": control_summary, "adjust": _brief(adjust_summary), "direct": direct_summary,
@@ -623,7 +640,9 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         report["ground_truth"] = evaluate_against_ground_truth(final_cams, ground_truth)
     if manual:
         _write_manual_residuals(project.report_dir / "manual_control_points.csv", final_cams, manual,
-                                manual_control, manual_files)
+                                manual_control, manual_labels)
+    else:  # an earlier run's, with points since removed
+        (project.report_dir / "manual_control_points.csv").unlink(missing_ok=True)
     try:
         from ..report import write_report
 
@@ -633,50 +652,66 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
     return report
 
 
-def _write_manual_residuals(path: Path, cams: dict, manual: dict, used: dict, files: list) -> None:
+def _write_manual_residuals(path: Path, cams: dict, manual: dict, used: dict, labels: dict) -> None:
     """Every manual point with its residual under the photo's final camera and whether the run used it (a point
-    the pose disagrees with by more than the control threshold is left out as a wrong click)."""
+    the pose disagrees with by more than the control threshold is left out as a wrong click). ``point`` is the
+    file's name column, else ``line N`` of the file."""
+    import csv
+    import io
+
     from ..resection import reprojection_errors
 
-    by_photo = {}
-    for f in files:
-        for name in manual:
-            if f.stem.lower() in (name.lower(), Path(name).stem.lower()):
-                by_photo[name] = f.name
-    lines = ["photo,file,point,u,v,X,Y,Z,residual_px,used"]
+    buf = io.StringIO()
+    wr = csv.writer(buf, lineterminator="\n")
+    wr.writerow(["photo", "file", "point", "u", "v", "X", "Y", "Z", "residual_px", "used"])
     for name in sorted(manual):
         uv, xyz = manual[name]
         cam = cams.get(name)
         e = reprojection_errors(cam, uv, xyz) if cam is not None else np.full(len(uv), np.nan)
         ok = {(float(a), float(b)) for a, b in used.get(name, (np.zeros((0, 2)),))[0]}
-        for i, ((u, v), X, r) in enumerate(zip(uv, xyz, e), start=1):
-            lines.append(f"{name},{by_photo.get(name, '')},{i},{u:.3f},{v:.3f},{X[0]:.6f},{X[1]:.6f},{X[2]:.6f},"
-                         + (f"{r:.3f}" if np.isfinite(r) else "") + f",{int((float(u), float(v)) in ok)}")
+        fname, lab = labels[name]
+        for k, ((u, v), X, r) in enumerate(zip(uv, xyz, e)):
+            wr.writerow([name, fname, lab[k], f"{u:.3f}", f"{v:.3f}", f"{X[0]:.6f}", f"{X[1]:.6f}", f"{X[2]:.6f}",
+                         f"{r:.3f}" if np.isfinite(r) else "", int((float(u), float(v)) in ok)])
+    lines = buf.getvalue().rstrip("\n").split("\n")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     tmp.write_text("\n".join(lines) + "\n")
     os.replace(tmp, path)
 
 
-def _manual_control_points(project: Project, photos: list, readable: list, say) -> tuple[dict, list]:
+def _manual_control_points(project: Project, photos: list, readable: list, say) -> tuple[dict, dict, dict]:
     """``control_points/<photo>.csv`` of the readable photos, read and checked before any work:
-    ({photo name: (uv, xyz)}, [files])."""
+    ({photo name: (uv, xyz)}, {photo name: (file name, point labels)}, {file name: content digest})."""
+    import hashlib
+
+    from ..formats.cameras import image_size
     from ..resection import read_control_points
 
-    files = project.control_point_files(photos)
+    files = project.control_point_files(photos, say=say)
     ok = {p.name for p in readable}
-    out = {}
+    out, labels = {}, {}
     for name, f in files.items():
         if name not in ok:
             continue
-        uv, xyz = read_control_points(f)
+        uv, xyz, lab = read_control_points(f, labels=True)
         if len(uv) < 6:
             raise InputError(f"{len(uv)} control points; a photo needs at least 6 (a resection with unknown "
                              "focal length)", path=f, field="control_points")
+        w, h = image_size(project.root / "photos" / name)
+        outside = np.flatnonzero(~((uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5)
+                                   & (uv[:, 1] <= h - 0.5)))
+        if len(outside):
+            k = int(outside[0])
+            raise InputError(f"{lab[k]}: pixel ({uv[k, 0]:g}, {uv[k, 1]:g}) is outside the {w}×{h} photo {name}"
+                             + (f" (and {len(outside) - 1} more)" if len(outside) > 1 else ""),
+                             path=f, field="control_points")
         out[name] = (uv, xyz)
+        labels[name] = (f.name, lab)
+    digests = {f.name: hashlib.sha256(f.read_bytes()).hexdigest()[:16] for f in files.values()}
     if out:
         say(f"manual control points for {len(out)} photos: " + ", ".join(f"{n} ({len(v[0])})" for n, v in out.items()))
-    return out, sorted(files.values())
+    return out, labels, digests
 
 
 def _brief(summary: dict) -> dict:
@@ -741,8 +776,10 @@ def _per_image(final_cams, control, control_json, adjust_summary, direct_records
 
             e = reprojection_errors(cam, *control[n])
             e = e[np.isfinite(e)]
+            inl = e < 4.0  # the adjustment's outlier threshold: wrong matches it set aside are not the fit
             d["control_points"] = int(len(e))
-            d["control_rmse_px"] = float(np.sqrt(np.mean(e ** 2))) if len(e) else math.nan
+            d["control_rmse_px"] = float(np.sqrt(np.mean(e[inl] ** 2))) if inl.any() else math.nan
+            d["control_outliers"] = int((~inl).sum())
             d["control_inliers_2px"] = int((e < 2.0).sum())
         if manual_control and n in manual_control:  # the user's own check: their points under the final camera
             from ..resection import reprojection_errors
