@@ -526,6 +526,25 @@ def test_cli_render(tmp_path):
     assert main(["-q", "render", str(tmp_path / "s.ply"), "--camera", str(tmp_path / "gt.json"), "--name", "plate",
                  "--photo", str(tmp_path / "nope.png"), "--out", str(tmp_path / "o4")]) == 2
     assert not (tmp_path / "o4").exists()
+    # pick: the scan point a render pixel shows, in the scan's own coordinates (for manual control points)
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "photoreg", "pick", str(tmp_path / "out" / "plate.json"), "100,80",
+                        "200.4,150.6"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    rows = [ln.split(",") for ln in r.stdout.strip().splitlines()]
+    assert rows[0] == ["u", "v", "X", "Y", "Z", "point"] and len(rows) == 3
+    from photoreg.formats import load_scan
+
+    xyz = load_scan(tmp_path / "s.ply").xyz
+    for (u, v), row in zip([(100, 80), (200, 151)], rows[1:]):
+        j = int(row[5])
+        assert j == idx[v, u] and np.allclose([float(x) for x in row[2:5]], xyz[j], atol=1e-6)
+        assert np.linalg.norm(cam.project(xyz[j:j + 1])[0] - [u, v]) < 3.0  # it shows that pixel
+    r = subprocess.run([sys.executable, "-m", "photoreg", "pick", str(tmp_path / "out" / "plate.json"), "400,10"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "outside the 320×240 render" in r.stderr
 
 
 def test_compiled_zbuffer_matches_brute_force_and_is_thread_safe(grotto):
