@@ -188,6 +188,29 @@ def _scan_for_matching(scan, cfg: RegisterConfig) -> tuple[str, str | None]:
     return cfg.attribute, None
 
 
+def _seed_point_pairs(model, name: str, cam: Camera, scan, mesh=None) -> tuple[np.ndarray, np.ndarray]:
+    """(SfM points, scan points): each SfM point observed in the located photo ``name``, paired with the scan point
+    the scan's render from the photo's camera shows at its observation (occlusion and mismatches are left to
+    the robust transfer)."""
+    from ..render import render_pinhole
+
+    idx, uv = [], []
+    for i, t in enumerate(model.tracks):
+        for n, p in t:
+            if n == name:
+                idx.append(i)
+                uv.append(p)
+    if not idx:
+        raise RegistrationError(f"the seed {name} observes no SfM point: the scale of the model is undetermined")
+    uv = np.asarray(uv, np.float64).reshape(-1, 2)
+    r = render_pinhole(scan, cam, normalize=None, mesh=mesh)
+    X = r.surface_points(uv)
+    ok = np.isfinite(X).all(axis=1)
+    if ok.sum() < 3:
+        raise RegistrationError(f"the scan shows nothing at the SfM points of the seed {name}")
+    return model.points3d[np.asarray(idx)[ok]], X[ok]
+
+
 def _real_colour(rgb: np.ndarray) -> bool:
     """Whether scan colours carry more than grey (files often store the intensity as R = G = B) and vary."""
     c = np.asarray(rgb[:: max(1, len(rgb) // 100_000)], np.float32)
@@ -350,12 +373,15 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         sc = scan()
         auto = choose_seeds(model, cfg.seeds) if model is not None else [p.name for p in readable]
         in_model = [n for n in manual if model is None or n in model.cameras]
-        if model is not None and len(in_model) == 1:
-            say(f"only {in_model[0]} has manual control points: two photos in the SfM model are needed to carry it "
-                "into the scan frame; the automatic seeds make up the second")
-        # photos with manual control points are the seeds; the automatic ones only make up a shortfall
-        candidates = in_model + ([n for n in auto if n not in manual] if len(in_model) < 2 or model is None else [])
-        want = max(cfg.seeds, len(in_model)) if model is not None else len(candidates)
+        # photos with manual control points are the seeds (one is enough to carry the SfM model: see step 03);
+        # the automatic ones are tried only when no photo of the model has manual points
+        if model is not None and in_model:
+            candidates = in_model + [n for n in manual if n not in in_model]
+            want = len(candidates)
+            say(f"seeds: the {len(in_model)} photo(s) of the SfM model with manual control points (no automatic seeds)")
+        else:
+            candidates = [n for n in manual] + [n for n in auto if n not in manual]
+            want = cfg.seeds if model is not None else len(candidates)
         max_fail = cfg.seed_tries or max(4, cfg.seeds + 1)
         located, tried = {}, {}
         use_station = cfg.seed_start == "station" or (cfg.seed_start == "auto" and sc.station is not None)
@@ -404,7 +430,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         write_json_atomic(tmp / "seeds.json", {"located": located, "failed": tried})
         if not located:
             hint = ("" if manual else "If features do not match between the photos and the scan's "
-                    f"{_attribute} (different modalities), give manual control points for two photos: "
+                    f"{_attribute} (different modalities), give manual control points for one or more photos: "
                     "control_points/<photo>.csv with rows u,v,X,Y,Z (photo pixel, scan coordinates). ")
             raise RegistrationError(f"no photo could be located against the scan ({len(tried)} tried). {hint}Per "
                                     "photo: " + "; ".join(f"{k}: {v}" for k, v in tried.items()))
@@ -420,9 +446,16 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
     def step_transfer(tmp: Path) -> dict:
         from ..align import transfer
 
-        if model is None or len(seed_cams) < 2:
-            return {"skipped": "no SfM model or fewer than 2 located photos: photos are located one by one"}
-        sim, moved, rep = transfer(model, {n: c for n, c in seed_cams.items() if n in model.cameras})
+        in_model = {n: c for n, c in seed_cams.items() if model is not None and n in model.cameras}
+        if model is None or not in_model:
+            return {"skipped": "no SfM model or no located photo in it: photos are located one by one"}
+        pairs = None
+        if len(in_model) == 1:  # one seed fixes pose, not scale: its SfM points against the scan it sees
+            name, cam = next(iter(in_model.items()))
+            pairs = _seed_point_pairs(model, name, cam, scan(), mesh())
+            say(f"one seed ({name}): the scale from {len(pairs[0])} of its SfM points paired with the scan points "
+                "its render shows there")
+        sim, moved, rep = transfer(model, in_model, point_pairs=pairs)
         save_model(moved, tmp / "model")
         return {"scale": sim.s, "report": rep}
 
