@@ -385,7 +385,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         max_fail = cfg.seed_tries or max(4, cfg.seeds + 1)
         located, tried = {}, {}
         use_station = cfg.seed_start == "station" or (cfg.seed_start == "auto" and sc.station is not None)
-        lcfg = dataclasses.replace(_locate_config(cfg, _attribute), search_max_seconds=cfg.search_max_seconds)
+        lcfg = _locate_config(cfg, _attribute)  # a seed's search tries every viewpoint (seed_tries bounds the seeds)
         for name in candidates:
             if len(located) >= want:
                 break
@@ -502,7 +502,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                 elif init is not None:
                     res = locate_photo(img, sc, init=init, mesh=mesh(), config=_locate_config(cfg, _attribute))
                 else:
-                    why = ("the SfM model is not in the scan frame (fewer than 2 seeds located)"
+                    why = ("the SfM model is not in the scan frame (no seed located in it)"
                            if model is not None and name in model.cameras else f"{name} is not in the SfM model")
                     say(f"  {name}: {why}: automatic viewpoint search against the scan (can take minutes; set "
                         "search_unplaced = false to skip such photos)")
