@@ -42,8 +42,10 @@ def residual_histogram_png(errors: np.ndarray, path: Path, *, width: int = 360, 
     _imwrite(path, img)
 
 
-def overlay_png(photo, camera, pts3d, errors, path: Path, *, max_width: int = 640) -> None:
-    """Photo thumbnail with the control points projected: green < 1 px, yellow < 2 px, red beyond."""
+def overlay_png(photo, camera, pts3d, errors, path: Path, *, max_width: int = 640, rejected=None) -> None:
+    """Photo thumbnail with the control points projected: green < 1 px, yellow < 2 px, red beyond; ``rejected``
+    ``(uv, xyz)`` manual points left out are drawn as magenta crosses at the click, joined to where the final
+    camera puts their scan point."""
     import cv2
 
     img = photo if photo.ndim == 3 else cv2.cvtColor(photo, cv2.COLOR_GRAY2BGR)
@@ -55,6 +57,15 @@ def overlay_png(photo, camera, pts3d, errors, path: Path, *, max_width: int = 64
             continue
         col = (0, 200, 0) if e < 1 else ((0, 220, 255) if e < 2 else (0, 0, 255))
         cv2.circle(thumb, (int(round((u + 0.5) * s - 0.5)), int(round((v + 0.5) * s - 0.5))), 2, col, -1)
+    if rejected is not None and len(rejected[0]):
+
+        def px(p):
+            return int(round((p[0] + 0.5) * s - 0.5)), int(round((p[1] + 0.5) * s - 0.5))
+
+        for a, b in zip(np.asarray(rejected[0], float), camera.project(rejected[1])):
+            cv2.drawMarker(thumb, px(a), (255, 0, 255), cv2.MARKER_TILTED_CROSS, 10, 2)
+            if np.isfinite(b).all():
+                cv2.line(thumb, px(a), px(b), (255, 0, 255), 1, cv2.LINE_AA)
     _imwrite(path, thumb)
 
 
@@ -68,8 +79,10 @@ def _imwrite(path: Path, img) -> None:
     os.replace(tmp, path)
 
 
-def write_report(project: Project, report: dict, *, photos_dir: Path, scan_loader=None, control=None) -> Path:
-    """Write report.json, overlays and report.html into ``project.report_dir``; returns the HTML path."""
+def write_report(project: Project, report: dict, *, photos_dir: Path, scan_loader=None, control=None,
+                 rejected=None) -> Path:
+    """Write report.json, overlays and report.html into ``project.report_dir``; returns the HTML path.
+    ``rejected``: {photo: (uv, xyz)} manual control points the run left out (drawn on the overlays)."""
     import cv2
 
     from .camera import Camera
@@ -89,7 +102,7 @@ def write_report(project: Project, report: dict, *, photos_dir: Path, scan_loade
             if photo is not None and len(X):
                 sel = np.linspace(0, len(X) - 1, min(len(X), 1500)).astype(int)
                 ov = f"overlays/{Path(name).stem}.png"
-                overlay_png(photo, cam, X[sel], e[sel], rd / ov)
+                overlay_png(photo, cam, X[sel], e[sel], rd / ov, rejected=(rejected or {}).get(name))
             hist = f"residuals/{Path(name).stem}.png"
             residual_histogram_png(e, rd / hist)
         rows.append((name, cam, d, ov, hist))

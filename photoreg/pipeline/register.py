@@ -679,10 +679,22 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
     try:
         from ..report import write_report
 
-        write_report(project, report, photos_dir=project.root / "photos", scan_loader=scan, control=control)
+        write_report(project, report, photos_dir=project.root / "photos", scan_loader=scan, control=control,
+                     rejected=_manual_rejected(manual, manual_control))
     except ImportError:  # pragma: no cover
         write_json_atomic(project.report_dir / "report.json", report)
     return report
+
+
+def _manual_rejected(manual: dict, used: dict) -> dict:
+    """{photo: (uv, xyz)} of the manual points the run left out."""
+    out = {}
+    for name, (uv, xyz) in manual.items():
+        ok = {(float(a), float(b)) for a, b in used.get(name, (np.zeros((0, 2)),))[0]}
+        m = np.array([(float(a), float(b)) not in ok for a, b in uv], bool)
+        if m.any():
+            out[name] = (uv[m], xyz[m])
+    return out
 
 
 def _write_manual_residuals(path: Path, cams: dict, manual: dict, used: dict, labels: dict) -> None:
