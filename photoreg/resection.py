@@ -1137,6 +1137,8 @@ def _pano_stations(scan, cfg: LocateConfig, station: bool, search: bool) -> list
     out = []
     if scan.station is not None:
         out.append(("station", np.asarray(scan.station, dtype=np.float64)))
+    elif scan.stations:  # a merged multi-station scan: every station is a viewpoint
+        out += [(f"station {k + 1}", np.asarray(t, dtype=np.float64)) for k, t in enumerate(scan.stations)]
     elif station:
         raise InputError("the scan has no station pose: use --init, --control-points or --search",
                          path=scan.source or None, field="station")

@@ -93,6 +93,8 @@ class Scan:
     name: str = ""
     intensity_range: tuple[float, float] | None = None
     images: list[ScanImage] = field(default_factory=list)
+    #: every station pose (4×4 scanner→world) of a merged scan; a single scan's is ``[station]``
+    stations: list = field(default_factory=list)
 
     def __post_init__(self):
         xyz = np.asarray(self.xyz, dtype=np.float64)
@@ -120,6 +122,9 @@ class Scan:
                 self.grid_shape = (int(self.grid[:, 0].max()) + 1, int(self.grid[:, 1].max()) + 1)
         if self.station is not None:
             self.station = np.asarray(self.station, dtype=np.float64).reshape(4, 4)
+        self.stations = [np.asarray(t, dtype=np.float64).reshape(4, 4) for t in self.stations]
+        if self.station is not None and len(self.stations) <= 1:  # one station: ``station`` is authoritative
+            self.stations = [self.station]
 
     def _check_len(self, name, arr, n):
         if len(arr) != n:
@@ -168,7 +173,8 @@ class Scan:
 
     @staticmethod
     def concatenate(scans: list[Scan], name: str = "") -> Scan:
-        """Merge scans (e.g. all stations of a file). Grid and station are dropped unless single."""
+        """Merge scans (e.g. all stations of a file). Grid and station are dropped unless single; every
+        station pose stays in ``stations`` (the seed search's viewpoints)."""
         if len(scans) == 1:
             return scans[0]
         if not scans:
@@ -180,7 +186,7 @@ class Scan:
             return np.concatenate(vals)
         return Scan(np.concatenate([s.xyz for s in scans]), cat("intensity"), cat("rgb"), cat("normals"),
                     source=scans[0].source, name=name or scans[0].name,
-                    images=[im for s in scans for im in s.images])
+                    images=[im for s in scans for im in s.images], stations=[t for s in scans for t in s.stations])
 
     def summary(self) -> dict:
         lo, hi = self.bounds()
@@ -189,6 +195,7 @@ class Scan:
              "intensity": None, "colour": self.has_colour, "normals": self.normals is not None,
              "grid": list(self.grid_shape) if self.grid_shape else None,
              "station": None if self.station is None else self.station[:3, 3].tolist(),
+             "stations": len(self.stations),
              "images": [f"{im.name} ({im.kind} {im.width}×{im.height})" for im in self.images]}
         if self.intensity is not None and len(self):
             d["intensity"] = [float(np.nanmin(self.intensity)), float(np.nanmax(self.intensity))]

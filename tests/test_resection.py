@@ -407,6 +407,26 @@ def test_locate_photo_from_the_station_of_a_georeferenced_scan(grotto):
     assert dr < 0.05 and dc < 0.005 and r.rmse_px < 0.6, (dr, dc, r.rmse_px)
 
 
+def test_merged_multi_station_scan_keeps_its_stations_as_viewpoints(grotto):
+    """A file with several stations is merged into one scan (station dropped); its station poses stay, and the
+    photo is located from their panoramas instead of the blind search over the scan's box."""
+    from photoreg.scan import Scan
+
+    st2 = grotto.scan.station.copy()
+    st2[:3, 3] += [0.9, 0.4, 0.0]
+    second = grotto.simulate_scan(st2, step_deg=0.6, name="station_1")
+    merged = Scan.concatenate([grotto.scan, second])
+    assert merged.station is None and len(merged.stations) == 2
+    assert np.allclose(merged.subset(np.arange(100)).stations[1], st2)  # kept through subset / finite
+    i = 4
+    gt = grotto.cameras[i]
+    r = locate_photo(grotto.photos[i], merged, intrinsics=gt.copy(R=np.eye(3), t=np.zeros(3)), station=True,
+                     config=LocateConfig(resection=CALIBRATED.resection))
+    assert [c["kind"] for c in r.report["locate"]["seed"]["candidates"]][:1] == ["station 1"]
+    dr, dc = r.camera.pose_error(gt)
+    assert dr < 0.05 and dc < 0.005, (dr, dc)
+
+
 def test_viewpoint_search_stops_at_its_time_limit(grotto):
     """A photo of something else (noise) with a limit: one candidate is tried, then the search stops and the
     error says why (register gives each photo SfM could not place 300 s by default)."""

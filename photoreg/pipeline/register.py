@@ -384,7 +384,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
             want = cfg.seeds if model is not None else len(candidates)
         max_fail = cfg.seed_tries or max(4, cfg.seeds + 1)
         located, tried = {}, {}
-        use_station = cfg.seed_start == "station" or (cfg.seed_start == "auto" and sc.station is not None)
+        use_station = cfg.seed_start == "station" or (cfg.seed_start == "auto" and bool(sc.stations))
         lcfg = _locate_config(cfg, _attribute)  # a seed's search tries every viewpoint (seed_tries bounds the seeds)
         for name in candidates:
             if len(located) >= want:
@@ -510,7 +510,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                     lcfg = dataclasses.replace(_locate_config(cfg, _attribute),
                                                search_max_seconds=cfg.search_max_seconds)
                     res = locate_photo(img, sc, intrinsics=intr, mesh=mesh(), search=True,
-                                       station=sc.station is not None, config=lcfg)
+                                       station=bool(sc.stations), config=lcfg)
             except RegistrationError as e:
                 rep[name] = {"ok": False, "reason": str(e)}
                 write_json_atomic(done, {"report": rep[name], "located": None})
