@@ -72,6 +72,7 @@ def _ratio_match(d1, d2, ratio=0.8):
 
     if len(d1) < 2 or len(d2) < 2:
         return np.zeros((0, 2), int)
+    cv2.setRNGSeed(0)  # FLANN's randomized trees draw from OpenCV's global RNG: its state would depend on earlier calls
     matcher = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
     knn = matcher.knnMatch(d1, d2, k=2)
     m = [(a.queryIdx, a.trainIdx) for a, b in (p for p in knn if len(p) == 2) if a.distance < ratio * b.distance]
