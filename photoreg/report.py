@@ -125,7 +125,8 @@ def write_report(project: Project, report: dict, *, photos_dir: Path, scan_loade
         h.append("<h2>Against ground truth</h2><p>" + ", ".join(
             f"median {html.escape(k)} = {v:.4g}" for k, v in med.items()) + "</p>")
     h.append("<h2>Photos</h2><table><tr><th>photo</th><th>f (px)</th><th>k1</th><th>control (outliers)</th>"
-             "<th>RMSE of the inliers (px)</th><th>manual points used: n, RMSE / max (px)</th>"
+             "<th>RMSE of the inliers (px)</th><th>tie points: RMSE after the adjustment (px)</th>"
+             "<th>manual points: used of given, RMSE / max (px)</th>"
              "<th>σ centre, own resection (mm)</th><th>σ angles, own resection (°)</th><th>overlay</th>"
              "<th>residuals</th></tr>")
     for name, cam, d, ov, hist in rows:
@@ -133,16 +134,19 @@ def write_report(project: Project, report: dict, *, photos_dir: Path, scan_loade
         sa = d.get("std_angles_deg")
         sc = np.asarray(sc, float) if sc else None
         sa = np.asarray(sa, float) if sa else None
-        man = (f"{d['manual_control_points']}: {d['manual_rmse_px']:.2f} / {d['manual_max_px']:.2f}"
-               if d.get("manual_control_points") else "")
+        man = (f"{d['manual_control_points']} of {d.get('manual_given', d['manual_control_points'])}: "
+               f"{d['manual_rmse_px']:.2f} / {d['manual_max_px']:.2f}" if d.get("manual_control_points") else "")
+        tie = (d.get("adjustment") or {}).get("sfm_rmse_after")
+        tie = f"{tie:.3f}" if isinstance(tie, float) and np.isfinite(tie) else "—"
+        rm = d.get("control_rmse_px")
+        rm = f"{rm:.3f}" if isinstance(rm, float) and np.isfinite(rm) else "—"
+        nc = f"{d['control_points']} ({d.get('control_outliers', 0)})" if "control_points" in d else "— (SfM only)"
         h.append(
             f"<tr><td>{html.escape(name)}</td><td>{cam.fx:.2f}</td><td>{cam.dist[0]:+.4f}</td>"
-            f"<td>{d.get('control_points', '')} ({d.get('control_outliers', 0)})</td>"
-            f"<td>{d.get('control_rmse_px', float('nan')):.3f}</td>"
+            f"<td>{nc}</td><td>{rm}</td><td>{tie}</td>"
             f"<td>{man}</td><td>{np.linalg.norm(sc) * 1000:.2f}</td>" if sc is not None else
             f"<tr><td>{html.escape(name)}</td><td>{cam.fx:.2f}</td><td>{cam.dist[0]:+.4f}</td>"
-            f"<td>{d.get('control_points', '')} ({d.get('control_outliers', 0)})</td>"
-            f"<td>{d.get('control_rmse_px', float('nan')):.3f}</td>"
+            f"<td>{nc}</td><td>{rm}</td><td>{tie}</td>"
             f"<td>{man}</td><td></td>")
         h.append(f"<td>{np.max(sa):.4f}</td>" if sa is not None else "<td></td>")
         h.append(f"<td>{f'<img src={ov!r}>' if ov else ''}</td><td>{f'<img src={hist!r}>' if hist else ''}</td></tr>")

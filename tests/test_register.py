@@ -92,10 +92,10 @@ def test_camera_files_are_read_back(registered):
     cams = {n: Camera.from_dict(d) for n, d in rep["cameras"].items()}
     rec = pycolmap.Reconstruction(str(root / "cameras" / "colmap"))
     assert rec.num_reg_images() == len(cams)
-    # the scan control points with their observations: what COLMAP / OpenMVS take depth ranges from (each
-    # photo's control points are mostly scan points of its own, so most tracks have one view: measured 7771
-    # points, mean track length 1.0, 0.30 px)
+    # the adjusted SfM tie points with their tracks: what COLMAP / OpenMVS take depth ranges and neighbour views
+    # from (the scan control points, exported before, are mostly one photo's each: mean track length 1.0)
     assert rec.num_points3D() > 1000 and rec.compute_mean_reprojection_error() < 1.5, rec.summary()
+    assert np.mean([p.track.length() for p in rec.points3D.values()]) > 2.0, rec.summary()
     assert all(sum(p.has_point3D() for p in im.points2D) > 100 for im in rec.images.values()), rec.summary()
     for fmt in ("colmap", "metashape", "opencv", "nerfstudio"):
         back = {c.name: c for c in read_cameras(root / "cameras" / fmt)}
@@ -108,7 +108,7 @@ def test_camera_files_are_read_back(registered):
     from photoreg.formats.openmvs import read_mvs
 
     sc = read_mvs(root / "cameras" / "openmvs" / "scene.mvs", points=True)
-    assert len(sc.vertices) > 1000 and all(len(v[0]) >= 1 for v in sc.views)
+    assert len(sc.vertices) > 1000 and all(len(v[0]) >= 2 for v in sc.views)  # each point links a pair of views
     assert all((root / "cameras" / "openmvs" / im["name"]).is_file() for im in sc.images)
     # nerfstudio's file_path is relative to transforms.json: it must reach the photos
     doc = json.loads((root / "cameras" / "nerfstudio" / "transforms.json").read_text())

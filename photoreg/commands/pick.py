@@ -59,6 +59,8 @@ def run(args) -> int:
         raise InputError(f"no {index_path.name} beside it (render writes STEM_index.npy)", path=meta_path)
     index = np.load(index_path)
     scan_path = args.scan or Path(meta.get("scan", ""))
+    if not args.scan and not scan_path.is_absolute() and (meta_path.parent / scan_path).is_file():
+        scan_path = meta_path.parent / scan_path  # an older render: relative to where it was run
     if not scan_path or not Path(scan_path).is_file():
         raise InputError(f"the scan it names ({meta.get('scan')!r}) is not found here; give --scan", path=meta_path,
                          field="scan")

@@ -159,7 +159,7 @@ def run(args) -> int:
     _atomic(out / f"{stem}_index.npy", lambda tmp: np.save(open(tmp, "wb"), r.index))
     if vis is not None:
         _imwrite(out / f"{stem}_overlay.png", vis)
-    meta = {"scan": str(args.scan), "kind": r.kind, "width": r.width, "height": r.height,
+    meta = {"scan": str(Path(args.scan).resolve()), "kind": r.kind, "width": r.width, "height": r.height,
             "coverage": r.coverage, "camera": None if camera is None else camera.to_dict(),
             "station": None if r.station is None else np.asarray(r.station).tolist(),
             "stats": {k: (float(v) if isinstance(v, float | np.floating) else v) for k, v in r.stats.items()}}

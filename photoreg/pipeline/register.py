@@ -425,8 +425,8 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
             if loc.get("features_failed"):
                 rec["features_failed"] = loc["features_failed"]
             located[name] = rec
-            say(f"  {name}: {res.summary()}" + (" (from the control points only: features found no match)"
-                                                 if loc.get("features_failed") else ""))
+            why = str(loc.get("features_failed") or "").split(";")[0].split(": try")[0]
+            say(f"  {name}: {res.summary()}" + (f" (from the control points only: {why[:160]})" if why else ""))
         write_json_atomic(tmp / "seeds.json", {"located": located, "failed": tried})
         if not located:
             hint = ("" if manual else "If features do not match between the photos and the scan's "
@@ -622,13 +622,19 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         photos_rel = os.path.relpath(project.root / "photos", project.cameras_dir / "nerfstudio")
         # one pass over the photos (each read once): colours of the COLMAP points, resampled PMVS / Bundler images
         fmts = list(cfg.formats)
-        sparse = (_control_points_for_export(names, cams, control)
-                  if {"colmap", "colmap-bin", "openmvs"} & set(fmts) else None)
+        sparse = None
+        if {"colmap", "colmap-bin", "openmvs"} & set(fmts):
+            adjusted = project.step_dir("05_adjust") / "model"
+            if (adjusted / "model.json").is_file():  # the adjusted SfM tie points: multi-view tracks
+                sparse = _sfm_points_for_export(load_model(adjusted), names, cams)
+            if sparse is None or not len(sparse[0]):
+                sparse = _control_points_for_export(names, cams, control)
         targets = {f: t for f in ("pmvs", "bundler", "mvstex", "openmvs")
                    if f in fmts and (t := _resampled_cameras(f, cams)) is not None}
         resampled = _photo_pass(tmp / "cameras", names, cams, sparse, targets, project.root / "photos", say)
         if sparse is not None:
-            say(f"cameras/colmap, openmvs: {len(sparse[0])} scan control points with their tracks as sparse points")
+            say(f"cameras/colmap, openmvs: {len(sparse[0])} sparse points ({sparse[3]}), mean track length "
+                f"{sum(len(o[0]) for o in sparse[2]) / max(1, len(sparse[0])):.1f}")
         for fmt in fmts:
             opts = {"image_dir": photos_rel} if fmt == "nerfstudio" else {}
             if fmt in ("colmap", "colmap-bin") and sparse is not None:
@@ -667,7 +673,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                   "export": export_summary},
               "cameras": {n: c.to_dict() for n, c in final_cams.items()},
               "per_image": _per_image(final_cams, control, control_json, adjust_summary, direct_records,
-                                      manual_control),
+                                      manual_control, {n: len(v[0]) for n, v in manual.items()}),
               "seconds": round(time.perf_counter() - t_all, 2), "fingerprint": fp_prev}
     if ground_truth:
         report["ground_truth"] = evaluate_against_ground_truth(final_cams, ground_truth)
@@ -755,7 +761,8 @@ def _manual_control_points(project: Project, photos: list, readable: list, say) 
         labels[name] = (f.name, lab)
     digests = {f.name: hashlib.sha256(f.read_bytes()).hexdigest()[:16] for f in files.values()}
     if out:
-        say(f"manual control points for {len(out)} photos: " + ", ".join(f"{n} ({len(v[0])})" for n, v in out.items()))
+        say(f"manual control points for {len(out)} photo{'s' if len(out) > 1 else ''}: "
+            + ", ".join(f"{n} ({len(v[0])})" for n, v in out.items()))
     return out, labels, digests
 
 
@@ -811,7 +818,8 @@ def _direct_refine(project: Project, cfg: RegisterConfig, cams: dict, control: d
     return out
 
 
-def _per_image(final_cams, control, control_json, adjust_summary, direct_records=None, manual_control=None) -> dict:
+def _per_image(final_cams, control, control_json, adjust_summary, direct_records=None, manual_control=None,
+               manual_given=None) -> dict:
     out = {}
     images = (adjust_summary.get("report") or {}).get("images", {}) if isinstance(adjust_summary, dict) else {}
     for n, cam in final_cams.items():
@@ -831,6 +839,7 @@ def _per_image(final_cams, control, control_json, adjust_summary, direct_records
 
             e = reprojection_errors(cam, *manual_control[n])
             d["manual_control_points"] = int(len(e))
+            d["manual_given"] = int((manual_given or {}).get(n, len(e)))
             d["manual_rmse_px"] = float(np.sqrt(np.nanmean(e ** 2))) if len(e) else math.nan
             d["manual_max_px"] = float(np.nanmax(e)) if len(e) else math.nan
         loc = control_json["located"].get(n)
@@ -850,7 +859,7 @@ def _per_image(final_cams, control, control_json, adjust_summary, direct_records
 
 def _control_points_for_export(names: list, cams: list, control: dict, max_px: float = 3.0):
     """The scan control points as a sparse model: (xyz (N, 3), rgb (N, 3) uint8 to be filled by
-    :func:`_photo_pass`, per camera (point index, uv)). A scan point seen in several photos is one point
+    :func:`_photo_pass`, per camera (point index, uv), what they are). A scan point seen in several photos is one point
     with a track (the same scan coordinates); an observation more than ``max_px`` from its projection by
     the final camera is left out."""
     per, all_xyz = [], []
@@ -867,7 +876,39 @@ def _control_points_for_export(names: list, cams: list, control: dict, max_px: f
     for uv, X in per:
         obs.append((inv[start:start + len(X)], uv))
         start += len(X)
-    return xyz, np.full((len(xyz), 3), 128, np.uint8), obs
+    return xyz, np.full((len(xyz), 3), 128, np.uint8), obs, "scan control points"
+
+
+def _sfm_points_for_export(model, names: list, cams: list, max_px: float = 3.0):
+    """The adjusted SfM tie points in the scan frame as a sparse model (as :func:`_control_points_for_export`):
+    points seen by at least two of the exported photos within ``max_px`` of their final cameras' projections.
+    Their tracks are what OpenMVS picks neighbour views from (a point seen by one photo links no pair)."""
+    col = {n: i for i, n in enumerate(names)}
+    pid, cid, uvs = [], [], []
+    for i, t in enumerate(model.tracks):
+        for n, uv in t:
+            if n in col:
+                pid.append(i)
+                cid.append(col[n])
+                uvs.append(uv)
+    if not pid:
+        return None
+    pid, cid, uvs = np.asarray(pid), np.asarray(cid), np.asarray(uvs, np.float64).reshape(-1, 2)
+    ok = np.zeros(len(pid), bool)
+    for k, c in enumerate(cams):
+        m = cid == k
+        if m.any():
+            ok[m] = np.linalg.norm(c.project(model.points3d[pid[m]]) - uvs[m], axis=1) <= max_px
+    pid, cid, uvs = pid[ok], cid[ok], uvs[ok]
+    views = np.bincount(pid, minlength=len(model.points3d))
+    keep = np.flatnonzero(views >= 2)
+    if not len(keep):
+        return None
+    new = np.full(len(model.points3d), -1)
+    new[keep] = np.arange(len(keep))
+    sel = new[pid] >= 0
+    obs = [(new[pid[sel & (cid == k)]], uvs[sel & (cid == k)]) for k in range(len(names))]
+    return model.points3d[keep], np.asarray(model.colors, np.uint8)[keep].copy(), obs, "SfM tie points"
 
 
 def _resampled_cameras(fmt: str, cams: list) -> list | None:
