@@ -194,21 +194,15 @@ def _seed_point_pairs(model, name: str, cam: Camera, scan, mesh=None) -> tuple[n
     the robust transfer)."""
     from ..render import render_pinhole
 
-    idx, uv = [], []
-    for i, t in enumerate(model.tracks):
-        for n, p in t:
-            if n == name:
-                idx.append(i)
-                uv.append(p)
-    if not idx:
+    uv, idx = model.observations(name)
+    if not len(idx):
         raise RegistrationError(f"the seed {name} observes no SfM point: the scale of the model is undetermined")
-    uv = np.asarray(uv, np.float64).reshape(-1, 2)
     r = render_pinhole(scan, cam, normalize=None, mesh=mesh)
     X = r.surface_points(uv)
     ok = np.isfinite(X).all(axis=1)
     if ok.sum() < 3:
         raise RegistrationError(f"the scan shows nothing at the SfM points of the seed {name}")
-    return model.points3d[np.asarray(idx)[ok]], X[ok]
+    return model.points3d[idx[ok]], X[ok]
 
 
 def _real_colour(rgb: np.ndarray) -> bool:
@@ -883,23 +877,18 @@ def _sfm_points_for_export(model, names: list, cams: list, max_px: float = 3.0):
     """The adjusted SfM tie points in the scan frame as a sparse model (as :func:`_control_points_for_export`):
     points seen by at least two of the exported photos within ``max_px`` of their final cameras' projections.
     Their tracks are what OpenMVS picks neighbour views from (a point seen by one photo links no pair)."""
-    col = {n: i for i, n in enumerate(names)}
+    seen = model.all_observations()
     pid, cid, uvs = [], [], []
-    for i, t in enumerate(model.tracks):
-        for n, uv in t:
-            if n in col:
-                pid.append(i)
-                cid.append(col[n])
-                uvs.append(uv)
+    for k, (n, c) in enumerate(zip(names, cams)):
+        if n in seen:
+            uv, idx = seen[n]
+            ok = np.linalg.norm(c.project(model.points3d[idx]) - uv, axis=1) <= max_px
+            pid.append(idx[ok])
+            cid.append(np.full(int(ok.sum()), k))
+            uvs.append(uv[ok])
     if not pid:
         return None
-    pid, cid, uvs = np.asarray(pid), np.asarray(cid), np.asarray(uvs, np.float64).reshape(-1, 2)
-    ok = np.zeros(len(pid), bool)
-    for k, c in enumerate(cams):
-        m = cid == k
-        if m.any():
-            ok[m] = np.linalg.norm(c.project(model.points3d[pid[m]]) - uvs[m], axis=1) <= max_px
-    pid, cid, uvs = pid[ok], cid[ok], uvs[ok]
+    pid, cid, uvs = np.concatenate(pid), np.concatenate(cid), np.concatenate(uvs)
     views = np.bincount(pid, minlength=len(model.points3d))
     keep = np.flatnonzero(views >= 2)
     if not len(keep):
