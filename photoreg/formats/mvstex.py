@@ -32,7 +32,7 @@ _IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".JPG", ".JPEG", ".
 
 def mvstex_lines(camera: Camera) -> str:
     """The two lines of ``camera``'s ``.cam`` file (distortion-free cameras only)."""
-    if np.any(np.asarray(camera.dist) != 0):
+    if camera.has_distortion:
         raise InputError(f"camera {camera.name!r} has lens distortion, which mvs-texturing does not apply: "
                          "write the photos undistorted into a distortion-free camera", field="dist")
     w, h = camera.width, camera.height

@@ -686,12 +686,17 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
     return report
 
 
+def _manual_used(uv: np.ndarray, used) -> np.ndarray:
+    """Which of a photo's manual points (uv) the control step kept (``used``: its (uv, xyz) or None)."""
+    kept = set() if used is None else {(float(a), float(b)) for a, b in used[0]}
+    return np.array([(float(a), float(b)) in kept for a, b in uv], bool)
+
+
 def _manual_rejected(manual: dict, used: dict) -> dict:
     """{photo: (uv, xyz)} of the manual points the run left out."""
     out = {}
     for name, (uv, xyz) in manual.items():
-        ok = {(float(a), float(b)) for a, b in used.get(name, (np.zeros((0, 2)),))[0]}
-        m = np.array([(float(a), float(b)) not in ok for a, b in uv], bool)
+        m = ~_manual_used(uv, used.get(name))
         if m.any():
             out[name] = (uv[m], xyz[m])
     return out
@@ -713,11 +718,11 @@ def _write_manual_residuals(path: Path, cams: dict, manual: dict, used: dict, la
         uv, xyz = manual[name]
         cam = cams.get(name)
         e = reprojection_errors(cam, uv, xyz) if cam is not None else np.full(len(uv), np.nan)
-        ok = {(float(a), float(b)) for a, b in used.get(name, (np.zeros((0, 2)),))[0]}
+        ok = _manual_used(uv, used.get(name))
         fname, lab = labels[name]
         for k, ((u, v), X, r) in enumerate(zip(uv, xyz, e)):
             wr.writerow([name, fname, lab[k], f"{u:.3f}", f"{v:.3f}", f"{X[0]:.6f}", f"{X[1]:.6f}", f"{X[2]:.6f}",
-                         f"{r:.3f}" if np.isfinite(r) else "", int((float(u), float(v)) in ok)])
+                         f"{r:.3f}" if np.isfinite(r) else "", int(ok[k])])
     lines = buf.getvalue().rstrip("\n").split("\n")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
