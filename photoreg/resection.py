@@ -731,6 +731,10 @@ def refine_camera(camera: Camera, pts2d, pts3d, *, refine_focal: bool = True, re
                         tr_solver=tr_solver, max_nfev=max_nfev)
     x = sol.x
     R, C, fx, fy, cx, cy, dist = unpack(x)
+    vals = np.array([fx, fy, cx, cy, *np.ravel(dist), *np.ravel(C)], np.float64)
+    if not (fx > 0 and fy > 0 and np.isfinite(vals).all()):  # wrong matches can drive the focal through zero
+        raise RegistrationError(f"the refinement diverged (focal {float(fx):.4g} px, principal point "
+                                f"{float(cx):.4g}, {float(cy):.4g}): the correspondences do not fit one camera")
     out = camera.copy(fx=float(fx), fy=float(fy), cx=float(cx), cy=float(cy), dist=dist, R=R, t=-R @ C)
     info = {"names": names, "cost": float(sol.cost), "nfev": int(sol.nfev), "success": bool(sol.success),
             "std": {}, "std_center": np.full(3, np.nan), "std_angles_deg": np.full(3, np.nan),

@@ -535,3 +535,19 @@ def test_control_point_csv_forms_a_new_user_tried(tmp_path):
     p.write_text("u,v,X,Y,Z\n1,2,3,4,5\n1,2,nan,4,5\n")
     with pytest.raises(InputError, match="line 3: NaN"):
         read_control_points(p)
+
+
+def test_refinement_that_drives_the_focal_through_zero_is_a_registration_error():
+    """Wrong matches can pull the focal length negative. That was an InputError from the Camera constructor,
+    which escaped locate's rounds and stopped `register` (a one-photo control-point seed in one CI run); it is
+    now a RegistrationError, which resect and locate handle (the previous pose, or the control points', stands).
+    The correspondences here come from a mirrored camera (f = −600 px): the least-squares optimum is negative."""
+    from photoreg.resection import refine_camera
+
+    X = np.random.default_rng(0).uniform([-1, -1, 3], [1, 1, 6], (60, 3))
+    uv = -600.0 * X[:, :2] / X[:, 2:] + [400, 300]
+    with pytest.raises(RegistrationError, match="diverged"):
+        refine_camera(Camera(800, 600, 600, 600, 400, 300), uv, X, refine_focal=True, refine_pp=True, loss="linear")
+    uv = 610.0 * X[:, :2] / X[:, 2:] + [400, 300]  # a real camera still refines
+    c, _ = refine_camera(Camera(800, 600, 600, 600, 400, 300), uv, X, refine_focal=True, refine_pp=True)
+    assert abs(c.fx - 610.0) < 1e-3
