@@ -83,7 +83,8 @@ class RegisterConfig:
     search_max_seconds: float | None = 300.0
     #: SfM options (photoreg.sfm.SfMConfig fields)
     sfm: dict = field(default_factory=dict)
-    #: attribute rendered for matching ("intensity", "rgb" or "auto": real colour, else intensity, else grey colour)
+    #: attribute rendered for matching ("intensity", "rgb" or "auto": real colour, else intensity, else grey colour;
+    #: with "auto", a seed the colour does not locate is tried on the intensity)
     attribute: str = "auto"
     #: refine each registered photo directly against the scan (MI + edges) as the last step; off by
     #: default: on the synthetic grotto the feature poses are the more precise and it costs ~10 s a photo
@@ -176,7 +177,7 @@ def _scan_for_matching(scan, cfg: RegisterConfig) -> tuple[str, str | None]:
     if cfg.attribute == "auto":
         if scan.rgb is not None and _real_colour(scan.rgb):
             return "rgb", None
-        if scan.intensity is not None and np.nanmax(scan.intensity) > np.nanmin(scan.intensity):
+        if _usable_intensity(scan):
             return "intensity", None
         if scan.rgb is not None:
             return "rgb", None
@@ -186,6 +187,22 @@ def _scan_for_matching(scan, cfg: RegisterConfig) -> tuple[str, str | None]:
     if cfg.attribute == "rgb" and scan.rgb is None:
         return "rgb", "the scan has no colour"
     return cfg.attribute, None
+
+
+def _usable_intensity(scan) -> bool:
+    return scan.intensity is not None and bool(np.nanmax(scan.intensity) > np.nanmin(scan.intensity))
+
+
+def _locate_seed_with(locate_photo, img, sc, lcfg, use_station: bool, control_points=None, **kw):
+    """One seed located with one attribute: from its control points, or the station panorama, then the search."""
+    if control_points is not None:
+        return locate_photo(img, sc, control_points=control_points, config=lcfg, **kw)
+    if use_station:
+        try:
+            return locate_photo(img, sc, station=True, search=False, config=lcfg, **kw)
+        except RegistrationError:  # the station did not work: try the search
+            pass
+    return locate_photo(img, sc, search=True, config=lcfg, **kw)
 
 
 def _seed_point_pairs(model, name: str, cam: Camera, scan, mesh=None) -> tuple[np.ndarray, np.ndarray]:
@@ -356,6 +373,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
             log.info("SfM did not register %s: %s", n, why)
 
     _attribute, no_match_reason = _scan_for_matching(scan(), cfg)
+    _alt_intensity = cfg.attribute == "auto" and _usable_intensity(scan())
     cfg_d["attribute"] = _attribute  # what "auto" resolved to: the steps from the seeds on depend on it
 
     # ---- 02 seeds
@@ -379,7 +397,27 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         max_fail = cfg.seed_tries or max(4, cfg.seeds + 1)
         located, tried = {}, {}
         use_station = cfg.seed_start == "station" or (cfg.seed_start == "auto" and bool(sc.stations))
-        lcfg = _locate_config(cfg, _attribute)  # a seed's search tries every viewpoint (seed_tries bounds the seeds)
+        # "auto" took the scan's colour: its intensity is the fall-back of each seed (a scanner camera's colour can
+        # be unusable: exposure, a misaligned camera, another day's light); the one that locates a seed goes first
+        order = [_attribute] + (["intensity"] if _attribute == "rgb" and _alt_intensity else [])
+
+        def locate_seed(img, **kw):
+            errors = []
+            for att in list(order):
+                lcfg = _locate_config(cfg, att)  # a seed's search tries every viewpoint (seed_tries bounds them)
+                try:
+                    res = _locate_seed_with(locate_photo, img, sc, lcfg, use_station, **kw)
+                except RegistrationError as e:
+                    errors.append(f"{att}: {e}" if len(order) > 1 else str(e))
+                    continue
+                if att != order[0]:
+                    say(f"  matched on the scan's {att}: its {order[0]} did not match; {att} goes first from now on")
+                    order.remove(att)
+                    order.insert(0, att)
+                res.report.setdefault("locate", {})["attribute"] = att
+                return res
+            raise RegistrationError("; ".join(errors))
+
         for name in candidates:
             if len(located) >= want:
                 break
@@ -392,8 +430,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
             if name in manual:
                 say(f"locating seed {name} from its {len(manual[name][0])} manual control points")
                 try:
-                    res = locate_photo(img, sc, intrinsics=intr, mesh=mesh(), control_points=manual[name],
-                                       config=lcfg)
+                    res = locate_seed(img, intrinsics=intr, mesh=mesh(), control_points=manual[name])
                 except RegistrationError as e:
                     tried[name] = f"manual control points: {e}"
                     say(f"  {name}: {tried[name]}")
@@ -401,19 +438,12 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
             else:
                 say(f"locating seed {name} against the scan ({'station panorama' if use_station else 'search'})")
                 try:
-                    res = locate_photo(img, sc, intrinsics=intr, mesh=mesh(), station=use_station,
-                                       search=not use_station, config=lcfg)
+                    res = locate_seed(img, intrinsics=intr, mesh=mesh())
                 except RegistrationError as e:
-                    if use_station:  # the station did not work: try the search
-                        try:
-                            res = locate_photo(img, sc, intrinsics=intr, mesh=mesh(), search=True, config=lcfg)
-                        except RegistrationError as e2:
-                            tried[name] = str(e2)
-                            continue
-                    else:
-                        tried[name] = str(e)
-                        continue
+                    tried[name] = str(e)
+                    continue
             rec = _resection_record(res)
+            rec["attribute"] = res.report["locate"]["attribute"]
             rec["seconds"] = round(time.perf_counter() - t0, 2)
             loc = res.report.get("locate", {})
             if loc.get("features_failed"):
@@ -421,19 +451,21 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
             located[name] = rec
             why = str(loc.get("features_failed") or "").split(";")[0].split(": try")[0]
             say(f"  {name}: {res.summary()}" + (f" (from the control points only: {why[:160]})" if why else ""))
-        write_json_atomic(tmp / "seeds.json", {"located": located, "failed": tried})
+        write_json_atomic(tmp / "seeds.json", {"located": located, "failed": tried, "attribute": order[0]})
         if not located:
             hint = ("" if manual else "If features do not match between the photos and the scan's "
-                    f"{_attribute} (different modalities), give manual control points for one or more photos: "
+                    f"{' or '.join(order)} (different modalities), give manual control points for one or more photos: "
                     "control_points/<photo>.csv with rows u,v,X,Y,Z (photo pixel, scan coordinates). ")
             raise RegistrationError(f"no photo could be located against the scan ({len(tried)} tried). {hint}Per "
                                     "photo: " + "; ".join(f"{k}: {v}" for k, v in tried.items()))
-        return {"located": sorted(located), "failed": tried}
+        return {"located": sorted(located), "failed": tried, "attribute": order[0]}
 
     cfg_d["control_points"] = manual_digests  # by content: touching a file (or saving it unchanged) redoes nothing
     fp = fingerprint(inputs, root=project.root, config=cfg_d)
     seeds_summary, _ = run_step(project, "02_seeds", step_seeds, fingerprint_=fp)
-    seeds = json.loads((project.step_dir("02_seeds") / "seeds.json").read_text())["located"]
+    seeds_json = json.loads((project.step_dir("02_seeds") / "seeds.json").read_text())
+    seeds = seeds_json["located"]
+    _attribute = seeds_json.get("attribute", _attribute)  # the one that located the seeds (colour or its fall-back)
     seed_cams = {n: Camera.from_dict(r["camera"]) for n, r in seeds.items()}
 
     # ---- 03 transfer
