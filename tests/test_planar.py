@@ -224,6 +224,59 @@ def test_manual_points_fill_sparse_areas_via_cli(wall_run, tmp_path):
     assert q2 < 0.5 * q1 and np.nanmedian(e2) < 0.5, (q1, q2, np.nanmedian(e2))
 
 
+def test_manual_points_alone_map_the_wall(wall_run, tmp_path):
+    """``--no-auto`` with a user's control points only: the map was built from the first 3 of them in Qhull's
+    incremental mode, which needs 4 in general position, so every manual-only run failed ("cannot be
+    triangulated (collinear or coincident?)"), also the fall-back the tool itself suggests when the automatic
+    points fail. 36 clicks on a 6 × 6 grid of vertices (cocircular quadruples, as a user's grid is), 0.3 px noise.
+
+    Measured median UV error inside the clicks' hull (piecewise-affine across the bulged wall, so it falls with
+    the grid's spacing): 5.5 / 2.05 / 1.03 px for 4 × 4 / 6 × 6 / 8 × 8 clicks."""
+    from photoreg.cli import main
+
+    X = wall_run["scene"].mesh.vertices
+    truth = _truth(wall_run, X)
+    cand = np.flatnonzero(np.isfinite(truth).all(1))
+    st = X[cand][:, [0, 2]]
+    lo, hi = np.percentile(st, 10, axis=0), np.percentile(st, 90, axis=0)
+    pick = []
+    for gx in np.linspace(lo[0], hi[0], 6):
+        for gz in np.linspace(lo[1], hi[1], 6):
+            pick.append(cand[np.argmin(np.linalg.norm(st - [gx, gz], axis=1))])
+    pick = np.unique(pick)
+    rng = np.random.default_rng(3)
+    uv = truth[pick] + rng.normal(0, 0.3, (len(pick), 2))
+    cp = tmp_path / "manual.csv"
+    cp.write_text("\n".join(["name,vertex,u,v"] + [f"m{k},{i},{u:.3f},{w:.3f}"
+                                                   for k, (i, (u, w)) in enumerate(zip(pick, uv))]) + "\n")
+    out = tmp_path / "manual_only"
+    assert main(["wall", str(wall_run["proj"]), "--mosaic", str(wall_run["out"]), "--control-points", str(cp),
+                 "--no-auto", "--out", str(out), "--no-loo", "--no-glb"]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["control_points"]["auto"] == 0 and rep["control_points"]["manual"] == len(pick) >= 30
+    v = np.loadtxt(out / "vertices.csv", delimiter=",", skiprows=1)
+    inside = (v[:, 3] == 0) & np.isfinite(truth).all(1)  # within the clicks' hull
+    err = np.linalg.norm(v[inside, 1:3] - truth[inside], axis=1)
+    assert inside.sum() > 50 and np.median(err) < 3.0, (inside.sum(), np.median(err))
+
+
+def test_wallmap_takes_three_points_and_a_cocircular_start():
+    """Qhull's incremental mode cannot start from 3 points or from 4 cocircular ones; the map then
+    triangulates in one batch (and re-triangulates on insertion), with the same affine reproduction."""
+    P3 = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    wm = WallMap(P3, _affine(P3))
+    q = np.array([[0.2, 0.3]])
+    assert np.abs(wm.map(q)[0] - _affine(q)).max() < 1e-9
+    g = np.stack(np.meshgrid(np.arange(4.0), np.arange(4.0)), -1).reshape(-1, 2)
+    first = [0, 1, 4, 5]  # the unit square: cocircular
+    rest = np.setdiff1d(np.arange(len(g)), first)
+    wm = WallMap(g[first], _affine(g[first]))
+    wm.add_points(g[rest], _affine(g[rest]))
+    Q = np.random.default_rng(0).uniform(0, 3, (500, 2))
+    out, outside = wm.map(Q)
+    assert not outside.any() and np.abs(out - _affine(Q)).max() < 1e-8 and len(wm.unused) == 0
+
+
 # ============================================================================ mosaic (fast, synthetic)
 def _canvas(h=520, w=1500, seed=3):
     import skimage.data

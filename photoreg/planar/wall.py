@@ -42,7 +42,9 @@ adds control points by hand where the automatic ones are sparse (boundaries).
 * :class:`WallMap` — the parameterization: SciPy/Qhull Delaunay of the control points in plane
   coordinates in incremental mode (:meth:`WallMap.add_points` inserts more points, e.g. manual
   ones, into the existing triangulation; Qhull inserts points one at a time — a Bowyer–Watson
-  style insertion rather than the Lawson flips of the seed, with the same Delaunay result),
+  style insertion rather than the Lawson flips of the seed, with the same Delaunay result; where
+  the incremental mode cannot start — fewer than 4 points, or a cocircular first simplex, as a
+  user's grid of clicks is — the points are triangulated in one batch instead),
   barycentric interpolation of mosaic coordinates. Outside the hull: the affine map of the nearest
   well-shaped (not sparse) triangle (``outside="affine"``; the hull's own triangles are often
   slivers) or a global homography (``"homography"``); those vertices are
@@ -922,24 +924,32 @@ class WallMap:
             raise InputError(f"need at least 3 control points to triangulate, got {len(P)}", field="control_points")
         self._scale = max(float(np.ptp(P, axis=0).max()), 1e-12)
         self._centre = P.mean(0)
-        self._tri = self._delaunay(P)
+        self._tri = self._delaunay(self._norm(P))
         self.values = M.copy()
         self._refresh()
 
     def _norm(self, P):
         return (np.asarray(P, np.float64) - self._centre) / self._scale
 
-    def _delaunay(self, P):
+    def _delaunay(self, Pn):
+        """Delaunay of normalized points: incremental, or in one batch where Qhull's incremental mode cannot start
+        (fewer than 4 points, or a cocircular first simplex, as a rectangular grid of clicks is): the batch
+        options (``Qz``, a point at infinity) take degenerate input. The triangulation is the same."""
         from scipy.spatial import Delaunay, QhullError
 
         try:
-            return Delaunay(self._norm(P), incremental=True)
+            return Delaunay(Pn, incremental=True)
+        except QhullError:
+            pass
+        try:
+            return Delaunay(Pn)
         except QhullError as e:
             raise InputError(f"the control points cannot be triangulated (collinear or coincident?): "
                              f"{str(e).splitlines()[0]}", field="control_points") from None
 
     def add_points(self, plane, mosaic) -> None:
-        """Insert more control points into the triangulation (incremental Delaunay)."""
+        """Insert more control points into the triangulation (incremental Delaunay; re-triangulated in one batch
+        where the triangulation is not incremental or Qhull's insertion fails)."""
         from scipy.spatial import QhullError
 
         P = np.asarray(plane, np.float64).reshape(-1, 2)
@@ -948,9 +958,8 @@ class WallMap:
             return
         try:
             self._tri.add_points(self._norm(P))
-        except QhullError as e:
-            raise InputError(f"control points could not be added: {str(e).splitlines()[0]}",
-                             field="control_points") from None
+        except (QhullError, RuntimeError):  # RuntimeError: not in incremental mode
+            self._tri = self._delaunay(np.concatenate([self._tri.points, self._norm(P)]))
         self.values = np.concatenate([self.values, M])
         self._refresh()
 
