@@ -46,6 +46,9 @@ def run(args) -> int:
     for n, why in rep["skipped"].items():
         print(f"  skipped {n}: {why}")
     print(f"cameras: {Path(args.project) / 'cameras'}")
+    for fmt, what in rep["steps"]["export"].get("formats", {}).items():
+        if isinstance(what, str):  # a format that cannot hold these cameras or names
+            print(f"  {fmt}: {what}")
     print(f"report:  {Path(args.project) / 'report' / 'report.html'}")
     if not rep["registered"] or (args.strict and rep["skipped"]):
         return 3

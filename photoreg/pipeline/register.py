@@ -682,7 +682,8 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                     paths = write_cameras(tmp / "cameras" / fmt, cams, fmt, image_names=names, **opts)
                 paths = list(paths) + resampled.get(fmt, [])
                 written[fmt] = [str(Path(p).relative_to(tmp)) for p in paths]
-            except PhotoregError as e:  # a format that cannot hold these cameras
+            except PhotoregError as e:  # a format that cannot hold these cameras (or names): none of it is kept
+                shutil.rmtree(tmp / "cameras" / fmt, ignore_errors=True)  # e.g. its resampled photos
                 written[fmt] = f"not written: {e}"
                 say(f"cameras/{fmt}: {written[fmt]}")
         return {"formats": written}
@@ -1013,28 +1014,34 @@ def _photo_pass(folder: Path, names: list, cams: list, sparse, targets: dict, ph
 
 def _publish(project: Project, src: Path, dst: Path) -> None:
     """Copy the exported camera files into PROJECT/cameras (replacing the previous ones atomically)."""
-    import os
-    import shutil
-
     if not src.is_dir():
         return
+    for stale in [*dst.parent.glob(f".{dst.name}.tmp*"), *dst.parent.glob(f".{dst.name}.old*")]:
+        shutil.rmtree(stale, ignore_errors=True)  # left by a run that was killed or failed here
     tmp = dst.with_name(f".{dst.name}.tmp{os.getpid()}")
-    if tmp.exists():
-        shutil.rmtree(tmp)
     def link_or_copy(a, b):  # the step's files stay in work/: hard links cost no space (resampled photos)
         try:
             os.link(a, b)
         except OSError:
             shutil.copy2(a, b)
 
-    shutil.copytree(src, tmp, copy_function=link_or_copy)
-    if dst.exists():
-        old = dst.with_name(f".{dst.name}.old{os.getpid()}")
-        os.replace(dst, old)
-        os.replace(tmp, dst)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, dst)
+    try:
+        shutil.copytree(src, tmp, copy_function=link_or_copy)
+        if dst.exists():
+            old = dst.with_name(f".{dst.name}.old{os.getpid()}")
+            os.replace(dst, old)
+            try:
+                os.replace(tmp, dst)
+            except OSError:
+                os.replace(old, dst)  # the previous cameras stay
+                raise
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, dst)
+    except OSError as e:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise InputError(f"cannot replace the camera files: {e.strerror or e} (the step's files are in {src})",
+                         path=dst) from None
 
 
 def evaluate_against_ground_truth(cameras: dict[str, Camera], gt: dict[str, Camera]) -> dict:
