@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,6 +24,8 @@ import numpy as np
 from .errors import InputError
 
 __all__ = ["Scan", "ScanImage"]
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -167,9 +170,17 @@ class Scan:
                                    normals=take(self.normals), grid=take(self.grid))
 
     def finite(self) -> Scan:
-        """Drop points with non-finite coordinates."""
+        """Drop points with non-finite coordinates, with a warning that counts them.
+
+        Every scan reader goes through this (:func:`photoreg.formats.load_scans`), so NaN or infinite
+        coordinates are treated alike in every format: dropped and counted, never kept (they would make the
+        bounds and everything after them NaN)."""
         ok = np.isfinite(self.xyz).all(axis=1)
-        return self if ok.all() else self.subset(ok)
+        if ok.all():
+            return self
+        log.warning("%s: dropping %d of %d point(s) with non-finite (NaN or infinite) coordinates",
+                    self.source or self.name or "scan", int((~ok).sum()), len(ok))
+        return self.subset(ok)
 
     @staticmethod
     def concatenate(scans: list[Scan], name: str = "") -> Scan:

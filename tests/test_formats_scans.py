@@ -584,3 +584,56 @@ def test_ply_scan_keeps_its_grid_and_station(tmp_path):
     assert back.grid_shape == scan.grid_shape and np.array_equal(back.grid, scan.grid)
     assert np.abs(back.station - scan.station).max() < 1e-12
     assert np.abs(back.xyz - scan.xyz).max() < 1e-6
+
+
+# --------------------------------------------------------------------------- damaged text scans, non-finite points
+def _ptx_text(matrix_rows, points) -> str:
+    head = [str(len(points)), "1", "0 0 0", "1 0 0", "0 1 0", "0 0 1", *matrix_rows]
+    return "\n".join(head + points) + "\n"
+
+
+def test_damaged_text_scans_name_the_line_and_what_was_expected(tmp_path):
+    rows = [f"{i}.5 {i}.25 1.0 0.5" for i in range(6)]
+    short = tmp_path / "short.xyz"  # a 2-column line mid-file was read as a NaN point, with no line number
+    short.write_text("\n".join(rows[:3] + ["7.5 8.5"] + rows[3:]) + "\n")
+    with pytest.raises(InputError) as ei:
+        load_scan(short)
+    msg = str(ei.value)
+    assert "short.xyz" in msg and "line 4" in msg and "2 column(s), expected at least 3" in msg and ei.value.field
+    cut = tmp_path / "cut.pts"  # the count line says 40, the file ends after 3 points and a cut-off line
+    cut.write_text("40\n" + "\n".join(rows[:3]) + "\n1.5 2")
+    with pytest.raises(InputError) as ei:
+        load_scans(cut)
+    msg = str(ei.value)
+    assert "cut.pts" in msg and "declares 40 points, the file ends after 3" in msg and "line 5" in msg
+    assert "truncated" in msg and "ignored" not in msg and ei.value.field == "point count"
+    identity = ["1 0 0 0", "0 1 0 0", "0 0 1 0", "0 0 0 1"]
+    pts = ["1 2 3 0.5", "2 3 4 0.5", "3 4 5 0.5"]
+    badmat = tmp_path / "badmat.ptx"  # a 3-number matrix row: "does not start with a PTX header", no line
+    badmat.write_text(_ptx_text(["1 0 0", *identity[1:]], pts))
+    with pytest.raises(InputError) as ei:
+        load_scan(badmat)
+    msg = str(ei.value)
+    assert "badmat.ptx" in msg and "line 7" in msg and "expected 4 numbers (transformation matrix row)" in msg
+
+
+def test_non_finite_points_are_dropped_and_counted_in_every_format(tmp_path, caplog):
+    from plyfile import PlyData, PlyElement
+
+    ptx = tmp_path / "nan.ptx"  # 0 0 0 (no return) is dropped silently, NaN / inf are counted
+    ptx.write_text(_ptx_text(["1 0 0 0", "0 1 0 0", "0 0 1 0", "0 0 0 1"],
+                             ["1 2 3 0.5", "nan nan nan 0.5", "0 0 0 0", "inf 1 2 0.5"]))
+    ply = tmp_path / "nan.ply"
+    v = np.zeros(4, dtype=[("x", "f8"), ("y", "f8"), ("z", "f8"), ("intensity", "f4")])
+    v["x"] = [1, np.nan, 2, 3]
+    v["z"] = [1, 1, np.inf, 1]
+    PlyData([PlyElement.describe(v, "vertex")]).write(str(ply))
+    xyz = tmp_path / "nan.xyz"
+    xyz.write_text("1 2 3\nnan 2 3\n4 5 6\n")
+    for path, kept, dropped in ((ptx, 1, 2), (ply, 2, 2), (xyz, 2, 1)):
+        caplog.clear()
+        with caplog.at_level(logging.WARNING):
+            s = load_scan(path)
+        assert len(s) == kept and np.isfinite(s.xyz).all() and np.isfinite(s.bounds()).all(), path.name
+        assert f"{path.name}: dropping {dropped} of {kept + dropped} point(s) with non-finite" in caplog.text
+    assert load_scan(ptx).grid.tolist() == [[0, 0]]  # the grid index of a kept point is its place in the file

@@ -120,6 +120,12 @@ def _looks_like_ptx(head: bytes) -> bool:
     return counts == [3, 3, 3, 3, 4, 4, 4, 4]
 
 
+def _starts_like_ptx(head: bytes) -> bool:
+    """The first two lines are counts (columns, rows), as a PTX header's are."""
+    lines = head.lstrip().replace(b"\r", b"").split(b"\n")
+    return len(lines) > 2 and lines[0].strip().isdigit() and lines[1].strip().isdigit()
+
+
 def _looks_like_text_points(head: bytes) -> bool:
     try:
         text = head.decode("utf-8")
@@ -167,6 +173,8 @@ def detect_scan_format(path) -> str:
     if _looks_like_ptx(head):
         return "ptx"
     if by_suffix == "ptx":
+        if _starts_like_ptx(head):  # the reader names the header line that is wrong and what it expected
+            return "ptx"
         raise InputError(f"has the .ptx suffix but does not start with a PTX header (columns, rows, scanner "
                          f"position and axes, a 4×4 transform; starts with {head[:16]!r})", path=path)
     if by_suffix is not None:
@@ -179,8 +187,15 @@ def detect_scan_format(path) -> str:
 
 
 def load_scans(path) -> list[Scan]:
-    """Every scan (station) in the file, points in the world frame. May be empty (an E57 without data3D)."""
-    path = Path(path)
+    """Every scan (station) in the file, points in the world frame. May be empty (an E57 without data3D).
+
+    Points with non-finite coordinates are dropped here, for every format, with a warning that counts them
+    (:meth:`Scan.finite`); a reader drops only what its format marks as missing (PTX ``0 0 0``, E57's
+    invalid state)."""
+    return [s.finite() for s in _read_scans(Path(path))]
+
+
+def _read_scans(path: Path) -> list[Scan]:
     fmt = detect_scan_format(path)
     if fmt == "e57":
         from .e57 import read_e57

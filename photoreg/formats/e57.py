@@ -319,9 +319,8 @@ def _scan_from(imf, libe57, header, path: Path, index: int) -> Scan:
         local = np.stack([rc * np.cos(az), rc * np.sin(az), r * np.sin(el)], axis=1)
         state = d.get("sphericalInvalidState")
         spherical = True
-    keep = np.isfinite(local).all(axis=1)
-    if state is not None:
-        keep &= state == 0
+    # points the file marks invalid; non-finite coordinates of valid ones are dropped and counted by load_scans
+    keep = np.ones(len(local), bool) if state is None else state == 0
     n_drop = int((~keep).sum())
     if n_drop:
         log.info("%s: scan %d: dropping %d invalid point(s)", path, index, n_drop)

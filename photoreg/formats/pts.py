@@ -19,8 +19,9 @@ Conventions:
   (−2048, 2047) only when the values are in that range and some are negative (the Leica signature);
   otherwise it is ``None`` because text files declare no range.
 * A count line that disagrees with the data: the declared count wins when more lines follow
-  (the surplus is ignored with a warning, like PDAL); a short block is read as far as it goes,
-  with a warning.
+  (the surplus is ignored with a warning, like PDAL); a block the file ends inside is an
+  :class:`~photoreg.errors.InputError` (a truncated file), like a truncated PTX.
+* A point line with fewer than 3 numbers is an error naming the line (it was read as a NaN point).
 
 The module also holds the fast text helpers the PTX reader uses (numpy's C ``loadtxt`` over
 newline-aligned chunks, with a ragged-row fallback).
@@ -126,7 +127,9 @@ def _parse_chunk(chunk: bytes, path, line_no: int) -> np.ndarray:
     except ValueError:
         pass
     # ragged rows: parse each group of lines with the same number of columns in one go
-    lines = [ln for ln in chunk.split(b"\n") if ln.strip()]
+    raw = chunk.split(b"\n")
+    where = [i for i, ln in enumerate(raw) if ln.strip()]  # index in the chunk of each non-blank line
+    lines = [raw[i] for i in where]
     counts = np.fromiter((len(ln.split()) for ln in lines), dtype=np.int64, count=len(lines))
     if not len(lines):
         return np.zeros((0, 3))
@@ -135,9 +138,19 @@ def _parse_chunk(chunk: bytes, path, line_no: int) -> np.ndarray:
         for c in np.unique(counts):
             rows = np.flatnonzero(counts == c)
             out[rows, :c] = _loadtxt(b"\n".join(lines[i] for i in rows)).reshape(len(rows), c)
-        return out
     except ValueError:
         pass
+    else:
+        short = np.flatnonzero(counts < 3)
+        if len(short) and counts.max() >= 3:  # a point needs x y z: a shorter line is damage, not a point
+            j = int(short[0])
+            cut = where[j] == len(raw) - 1  # the chunk's last line, without an end of line
+            more = f" (and {len(short) - 1} more such line(s))" if len(short) > 1 else ""
+            raise InputError(f"line {line_no + where[j]}: {counts[j]} column(s), expected at least 3 (x y z), as the "
+                             f"other lines have{more}"
+                             + ("; it is the last line and has no end of line: is the file truncated?" if cut else ""),
+                             path=path, field="xyz")
+        return out
     for i, raw in enumerate(chunk.split(b"\n")):  # find the offending line for the message
         try:
             [float(t) for t in raw.split()]
@@ -205,11 +218,19 @@ def read_pts(path) -> list[Scan]:
             count = int(toks[0])
             start = nxt
             end, missing = advance_lines(data, start, count)
-            if missing and not data.endswith(b"\n"):
-                end = data.rfind(b"\n") + 1 if data.rfind(b"\n") >= start else start  # the cut last line
+            if missing:
+                cut = not data.endswith(b"\n")  # the last line stops short of its end of line
+                if cut:
+                    end = data.rfind(b"\n") + 1 if data.rfind(b"\n") >= start else start
+                held = sum(1 for ln in data[start:end].split(b"\n") if ln.strip())
+                last = line_no + count - missing
+                raise InputError(f"line {line_no}: the block declares {count} points, the file ends after {held}"
+                                 + (f" (and a cut-off line {last})" if cut else "") + "; the file is truncated",
+                                 path=path, field="point count")
             arr = parse_numeric_lines(data, start, end, path=path, first_line=line_no + 1)
-            if missing or len(arr) < count:
-                log.warning("%s: block at line %d declares %d points but holds %d", path, line_no, count, len(arr))
+            if len(arr) < count:
+                log.warning("%s: block at line %d declares %d points but holds %d (blank lines?)", path, line_no,
+                            count, len(arr))
             blocks.append((arr, count))
             line_no += 1 + count - missing
             pos = end
@@ -240,8 +261,7 @@ def columns_to_scan(arr: np.ndarray, *, path, name: str) -> Scan:
         return Scan(np.zeros((0, 3)), source=str(path), name=name)
     if k < 3:
         raise InputError(f"expected at least 3 columns (x y z), found {k}", path=path)
-    xyz = arr[:, :3]
-    ok = np.isfinite(xyz).all(axis=1)
+    xyz = arr[:, :3]  # non-finite coordinates are dropped (and counted) by load_scans, as for every format
     intensity = rgb = normals = None
     if k == 4 or k == 5 or k >= 7:
         intensity = arr[:, 3]
@@ -266,8 +286,4 @@ def columns_to_scan(arr: np.ndarray, *, path, name: str) -> Scan:
         fin = intensity[np.isfinite(intensity)]
         if fin.size and fin.min() < 0 and fin.min() >= LEICA_PTS_RANGE[0] and fin.max() <= LEICA_PTS_RANGE[1]:
             irange = LEICA_PTS_RANGE
-    scan = Scan(xyz, intensity, rgb, normals, source=str(path), name=name, intensity_range=irange)
-    if not ok.all():
-        log.warning("%s: dropping %d point(s) with non-finite coordinates", path, int((~ok).sum()))
-        scan = scan.subset(ok)
-    return scan
+    return Scan(xyz, intensity, rgb, normals, source=str(path), name=name, intensity_range=irange)

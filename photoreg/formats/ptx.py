@@ -19,7 +19,8 @@ Conventions:
 * Points are transformed to the world frame with the 4×4 matrix (checked against PDAL's
   expected values for ``complex-transform.ptx`` and the two identical clouds of
   ``multiple-and-transform.ptx``).
-* Missing points are written as ``0 0 0`` (scanner frame); they are dropped, and the grid
+* Missing points are written as ``0 0 0`` (scanner frame); they are dropped silently (non-finite
+  ones are dropped with a warning that counts them, as in every format), and the grid
   index of every kept point is its position in the file: point ``i`` → column ``i // rows``,
   row ``i % rows`` (rows as stored, not flipped). ``grid_shape = (rows, columns)``.
 * ``station`` (scanner→world) is the column-vector form of the 4×4 matrix; when that matrix is
@@ -122,7 +123,7 @@ def _to_scan(arr: np.ndarray, rows: int, cols: int, position, axes, M, *, path, 
         raise InputError(f"scan {name!r}: expected x y z [intensity [r g b]], found {k} column(s)", path=path)
     local = arr[:, :3] if len(arr) else np.zeros((0, 3))
     idx = np.arange(len(arr))
-    keep = np.isfinite(local).all(axis=1) & np.any(local != 0.0, axis=1)
+    keep = np.any(local != 0.0, axis=1)  # 0 0 0: no return; NaN / inf ones are counted by load_scans
     local = local[keep]
     idx = idx[keep]
     T = M.T.copy()  # column-vector form: world = T @ [x y z 1]
