@@ -11,6 +11,7 @@ Real data (../shared/data, see its README):
 from __future__ import annotations
 
 import json
+import logging
 import math
 from pathlib import Path
 
@@ -164,6 +165,27 @@ def test_colmap_helpers(tmp_path):
         colmap.camera_from_colmap_params(5, 100, 80, [1] * 8)
     with pytest.raises(InputError, match="k4"):
         colmap.camera_from_colmap_params("FULL_OPENCV", 100, 80, [1, 1, 1, 1, 0, 0, 0, 0, 0, 0.1, 0, 0])
+
+
+def test_colmap_images_txt_cut_off_is_refused(tmp_path, caplog):
+    """images.txt cut after its first image was read as a one-image model, silently: its header comment (which
+    COLMAP and our writer write) declares the number of images."""
+    colmap.write_colmap(tmp_path, _random_cameras(4, n=2))
+    path = tmp_path / "images.txt"
+    text = path.read_text()
+    assert "# Number of images: 2" in text
+    lines = text.splitlines(keepends=True)
+    first = next(i for i, ln in enumerate(lines) if not ln.startswith("#"))
+    path.write_text("".join(lines[:first + 1]) + lines[first + 1][:30])  # image 1 and part of its points line
+    with pytest.raises(InputError) as ei:
+        colmap.read_colmap(tmp_path)
+    msg = str(ei.value)
+    assert "images.txt" in msg and ei.value.field == "Number of images" and "declares 2 images" in msg
+    assert "holds 1" in msg and "truncated" in msg
+    path.write_text(text.replace("Number of images: 2", "Number of images: 1"))  # stale the other way: a warning
+    with caplog.at_level(logging.WARNING):
+        assert len(colmap.read_colmap(tmp_path)) == 2
+    assert "declares 1 images, the file holds 2" in caplog.text
 
 
 def test_colmap_names_and_stale_files(tmp_path):

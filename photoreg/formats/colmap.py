@@ -460,11 +460,17 @@ def _read_cameras_txt(path: Path) -> dict:
 def _read_images_txt(path: Path) -> dict:
     images = {}
     lines = read_text_file(path, "COLMAP images.txt").splitlines()
+    declared = None  # COLMAP's header comment "# Number of images: N, mean observations per image: M"
     i = 0
     while i < len(lines):
         ln = lines[i].strip()
         i += 1
-        if not ln or ln.startswith("#"):
+        if ln.startswith("#"):
+            m = re.match(r"#\s*Number of images:\s*(\d+)", ln)
+            if m and declared is None:
+                declared = int(m.group(1))
+            continue
+        if not ln:
             continue
         tok = ln.split()
         try:
@@ -480,6 +486,12 @@ def _read_images_txt(path: Path) -> dict:
             raise InputError(f"line {i}: bad pose of image {iid}", path=path, field="IMAGE")
         images[iid] = (q, t, cid, name)
         i += 1  # the POINTS2D line (possibly empty) follows every image line
+    if declared is not None and len(images) < declared:
+        raise InputError(f"the header declares {declared} images, the file holds {len(images)}; the file is "
+                         "truncated (or the header comment is stale: correct it)", path=path, field="Number of images")
+    if declared is not None and len(images) > declared:
+        log.warning("%s: the header declares %d images, the file holds %d (a stale header comment?); reading all",
+                    path, declared, len(images))
     return images
 
 
