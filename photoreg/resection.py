@@ -1028,14 +1028,20 @@ def read_control_points(path, *, labels: bool = False):
                              "such as name,u,v,X,Y,Z", path=path) from None
         cols = [head.index(w) for w in want]
         name_col = next((head.index(k) for k in ("name", "id", "label", "point") if k in head), None)
+        width, of = len(head), "the header has"
         rows = rows[1:]
     elif len(rows[0][1]) != 5:
         raise InputError(f"line {rows[0][0]}: {len(rows[0][1])} numbers without a header; which are u,v,X,Y,Z is "
                          "ambiguous: add a header such as id,u,v,X,Y,Z", path=path)
+    else:
+        width, of = 5, "the first row has"
     if not rows:
         raise InputError("no control points: the file has a header only (expected rows u,v,X,Y,Z)", path=path)
     data, names = [], []
     for i, r in rows:
+        if len(r) > width:  # e.g. decimal commas in a comma-separated file: every number split in two
+            hint = " (decimal commas? use a point as the decimal separator)" if delim == "," else ""
+            raise InputError(f"line {i}: {len(r)} fields, {of} {width}{hint}", path=path, field="control_points")
         try:
             vals = [float(r[c]) for c in cols]
         except (ValueError, IndexError):
@@ -1048,6 +1054,25 @@ def read_control_points(path, *, labels: bool = False):
     if labels:
         return a[:, :2].copy(), a[:, 2:].copy(), names
     return a[:, :2].copy(), a[:, 2:].copy()
+
+
+def check_control_points(uv, labels, image_size, *, path, image_name: str, min_points: int = 6) -> None:
+    """The checks of one photo's manual control points (``register``'s ``control_points/`` files and
+    ``locate --control-points``): at least ``min_points`` of them (a resection with unknown focal length, the DLT,
+    needs 6) and every pixel inside the photo (``image_size`` = (width, height); OpenCV pixel centres, so the
+    photo spans −0.5 … width − 0.5). A failed check is an :class:`InputError` naming ``path`` and the point."""
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    if len(uv) < min_points:
+        raise InputError(f"{len(uv)} control points; a photo needs at least {min_points} (a resection with unknown "
+                         "focal length)", path=path, field="control_points")
+    w, h = image_size
+    outside = np.flatnonzero(~((uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5)
+                               & (uv[:, 1] <= h - 0.5)))
+    if len(outside):
+        k = int(outside[0])
+        raise InputError(f"{labels[k]}: pixel ({uv[k, 0]:g}, {uv[k, 1]:g}) is outside the {w}×{h} photo {image_name}"
+                         + (f" (and {len(outside) - 1} more)" if len(outside) > 1 else ""),
+                         path=path, field="control_points")
 
 
 def overlay_image(image, camera: Camera, pts2d=None, pts3d=None, inliers=None, *, scan_xyz=None,

@@ -513,6 +513,47 @@ def test_control_point_csv_with_semicolons_and_decimal_commas(tmp_path):
     assert np.allclose(uv, [[10.5, 20.25]]) and np.allclose(xyz, [[1.5, 2, 3.25]])
 
 
+def test_control_point_csv_with_decimal_commas_in_a_comma_file_is_refused(tmp_path):
+    """Decimal commas in a comma-separated file split every number in two: the columns were then misread
+    without a word, and the resection ended in rc 3 ("only 5 of 10 correspondences agree")."""
+    from photoreg.resection import read_control_points
+
+    p = tmp_path / "cp.csv"
+    p.write_text("u,v,X,Y,Z,point\n40,40,-1,307091,3,014061,1,861867,27947\n")
+    with pytest.raises(InputError) as ei:
+        read_control_points(p)
+    msg = str(ei.value)
+    assert "cp.csv" in msg and ei.value.field == "control_points"
+    assert "line 2: 9 fields, the header has 6 (decimal commas? use a point as the decimal separator)" in msg
+    p.write_text("1,2,3,4,5\n1,2,3,4,5,6\n")  # no header: the first row sets the width
+    with pytest.raises(InputError, match="line 2: 6 fields, the first row has 5"):
+        read_control_points(p)
+
+
+def test_locate_refuses_control_points_outside_the_photo(tmp_path, capsys):
+    """register refused a click outside the photo, locate accepted it silently (the same check now)."""
+    import cv2
+
+    from photoreg.cli import main
+
+    cv2.imwrite(str(tmp_path / "photo.png"), np.zeros((240, 320, 3), np.uint8))
+    (tmp_path / "scan.xyz").write_text("".join(f"{i} {i % 3} {i % 5} 0.5\n" for i in range(20)))
+    rows = [f"p{k},{20 + 40 * k},{30 + 20 * k},{k},{k % 2},{k % 3}" for k in range(6)]
+    rows[2] = "far,99999,40,1,2,3"
+    (tmp_path / "cp.csv").write_text("name,u,v,X,Y,Z\n" + "\n".join(rows) + "\n")
+    out = tmp_path / "out"
+    rc = main(["locate", str(tmp_path / "photo.png"), "--scan", str(tmp_path / "scan.xyz"), "--control-points",
+               str(tmp_path / "cp.csv"), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "cp.csv" in err and "[control_points]" in err, err
+    assert "far: pixel (99999, 40) is outside the 320×240 photo photo.png" in err and "Traceback" not in err
+    assert not out.exists()
+    (tmp_path / "cp.csv").write_text("name,u,v,X,Y,Z\n" + "\n".join(rows[:5]) + "\n")  # too few: same check
+    rc = main(["locate", str(tmp_path / "photo.png"), "--scan", str(tmp_path / "scan.xyz"), "--control-points",
+               str(tmp_path / "cp.csv"), "--out", str(out)])
+    assert rc == 2 and "at least 6" in capsys.readouterr().err and not out.exists()
+
+
 def test_control_point_csv_forms_a_new_user_tried(tmp_path):
     """Semicolons without a header, Excel's UTF-8 byte-order mark, a trailing separator, labels from a name
     column; six numbers without a header are refused (one was silently read as u = the point number)."""

@@ -66,7 +66,14 @@ def run(args) -> int:
     from ..formats import load_scan, read_image
     from ..formats.cameras import read_camera_file
     from ..progress import bar
-    from ..resection import LocateConfig, ResectionConfig, locate_photo, overlay_image, read_control_points
+    from ..resection import (
+        LocateConfig,
+        ResectionConfig,
+        check_control_points,
+        locate_photo,
+        overlay_image,
+        read_control_points,
+    )
 
     photo = read_image(args.image, "photo", cv2.IMREAD_COLOR)
     scan = load_scan(args.scan)
@@ -78,10 +85,11 @@ def run(args) -> int:
     size = (photo.shape[1], photo.shape[0])
     init = read_camera_file(args.init, image=args.image, image_size=size) if args.init else None
     intrinsics = read_camera_file(args.intrinsics, image=args.image, image_size=size) if args.intrinsics else None
-    cps = read_control_points(args.control_points) if args.control_points else None
-    if cps is not None and len(cps[0]) < 6:
-        raise InputError(f"{len(cps[0])} control points; at least 6 are needed (the DLT needs 6)",
-                         path=args.control_points)
+    cps = None
+    if args.control_points:
+        uv, xyz, labels = read_control_points(args.control_points, labels=True)
+        check_control_points(uv, labels, size, path=args.control_points, image_name=args.image.name)
+        cps = (uv, xyz)
     rcfg = ResectionConfig(threshold_px=args.threshold, refine_focal=not args.fix_intrinsics,
                            refine_dist=() if args.fix_intrinsics else ("k1", "k2"), refine_pp=args.refine_pp)
     cfg = LocateConfig(resection=rcfg, max_rounds=args.rounds)

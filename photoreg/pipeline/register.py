@@ -769,7 +769,7 @@ def _manual_control_points(project: Project, photos: list, readable: list, say) 
     import hashlib
 
     from ..formats.cameras import image_size
-    from ..resection import read_control_points
+    from ..resection import check_control_points, read_control_points
 
     files = project.control_point_files(photos, say=say)
     ok = {p.name for p in readable}
@@ -778,17 +778,7 @@ def _manual_control_points(project: Project, photos: list, readable: list, say) 
         if name not in ok:
             continue
         uv, xyz, lab = read_control_points(f, labels=True)
-        if len(uv) < 6:
-            raise InputError(f"{len(uv)} control points; a photo needs at least 6 (a resection with unknown "
-                             "focal length)", path=f, field="control_points")
-        w, h = image_size(project.root / "photos" / name)
-        outside = np.flatnonzero(~((uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5)
-                                   & (uv[:, 1] <= h - 0.5)))
-        if len(outside):
-            k = int(outside[0])
-            raise InputError(f"{lab[k]}: pixel ({uv[k, 0]:g}, {uv[k, 1]:g}) is outside the {w}×{h} photo {name}"
-                             + (f" (and {len(outside) - 1} more)" if len(outside) > 1 else ""),
-                             path=f, field="control_points")
+        check_control_points(uv, lab, image_size(project.root / "photos" / name), path=f, image_name=name)
         out[name] = (uv, xyz)
         labels[name] = (f.name, lab)
     digests = {f.name: hashlib.sha256(f.read_bytes()).hexdigest()[:16] for f in files.values()}
