@@ -218,6 +218,40 @@ def test_register_refuses_two_scan_files_and_a_damaged_one_before_sfm(tmp_path, 
     assert r.returncode == 2 and "2 scan files" in r.stderr, r.stderr
 
 
+def test_register_reads_a_truncated_scan_and_a_broken_mesh_before_sfm(tmp_path):
+    """Both passed the format check and were read after structure from motion (minutes on a real project)."""
+    import cv2
+    import numpy as np
+
+    from photoreg.mesh import Mesh, write_mesh
+    from photoreg.scan import Scan
+    from photoreg.synthetic import write_scan_file
+
+    proj = tmp_path / "p"
+    (proj / "photos").mkdir(parents=True)
+    (proj / "scan").mkdir()
+    for n in ("a.png", "b.png"):
+        cv2.imwrite(str(proj / "photos" / n), np.zeros((64, 64, 3), np.uint8))
+    rng = np.random.default_rng(0)
+    write_scan_file(proj / "scan" / "scan.ply", Scan(rng.uniform(0, 1, (2000, 3)), rng.uniform(0, 1, 2000)))
+    data = (proj / "scan" / "scan.ply").read_bytes()
+    good_scan = data
+    (proj / "scan" / "scan.ply").write_bytes(data[:len(data) // 2])  # a copy cut off half-way
+    r = _cli("register", str(proj))
+    assert r.returncode == 2 and "scan.ply" in r.stderr and "end-of-file" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and "structure from motion" not in r.stdout, r.stdout
+    assert not (proj / "work" / "01_sfm").exists()
+    (proj / "scan" / "scan.ply").write_bytes(good_scan)
+    (proj / "mesh").mkdir()
+    write_mesh(proj / "mesh" / "m.ply", Mesh(rng.uniform(0, 1, (300, 3)), rng.integers(0, 300, (500, 3))))
+    data = (proj / "mesh" / "m.ply").read_bytes()
+    (proj / "mesh" / "m.ply").write_bytes(data[:len(data) // 2])
+    r = _cli("register", str(proj))
+    assert r.returncode == 2 and "m.ply" in r.stderr and "cannot parse PLY" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and "structure from motion" not in r.stdout, r.stdout
+    assert not (proj / "work" / "01_sfm").exists()
+
+
 def test_wall_check_fraction_outside_0_1_is_refused():
     from photoreg.errors import InputError
     from photoreg.planar.wall import WallConfig

@@ -340,15 +340,21 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
     def scan():
         if "scan" not in _scan_cache:
             say(f"reading scan {scan_path.name}")
-            _scan_cache["scan"] = load_scan(scan_path).finite()
+            _scan_cache["scan"] = load_scan(scan_path)  # non-finite points dropped (and counted) by the reader
         return _scan_cache["scan"]
 
     def mesh():
         if mesh_path is None:
             return None
         if "mesh" not in _scan_cache:
+            say(f"reading mesh {mesh_path.name}")
             _scan_cache["mesh"] = read_mesh(mesh_path)
         return _scan_cache["mesh"]
+
+    # a truncated or damaged scan or mesh is named now, not after structure from motion (minutes on a real
+    # project): both are read anyway, the scan right after SfM and the mesh by the seeds
+    scan()
+    mesh()
 
     # ---- 01 sfm
     def step_sfm(tmp: Path) -> dict:
