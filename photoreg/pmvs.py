@@ -682,24 +682,25 @@ def write_pmvs_outputs(result: PmvsResult, out_dir, *, name: str = "textured") -
 
     from .formats.cameras import atomic_write
     from .mesh import write_mesh
+    from .outputs import output_set
     from .texture import export_glb, export_obj
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     paths = {}
-    write_mesh(out / "mesh.ply", result.mesh)
-    paths["mesh"] = out / "mesh.ply"
-    if result.textured is not None:
-        paths["obj"] = export_obj(result.textured.mesh, out / f"{name}.obj")
-        paths["glb"] = export_glb(result.textured.mesh, out / f"{name}.glb")
-    if result.study:
-        paths["study"] = atomic_write(out / "study.json", json.dumps(strict_json(result.study), indent=2,
-                                                                        default=json_default))
-        for k, (render, photo, mask) in result.renders.items():
-            img = np.concatenate([photo, np.where(mask[..., None], render, 0.3 * photo)], axis=1)
-            ok, buf = cv2.imencode(".png", np.clip(img[..., ::-1], 0, 255).astype(np.uint8))
-            if ok:
-                paths[f"heldout_{k}"] = atomic_write(out / f"heldout_{k}.png", buf.tobytes())
-    paths["report"] = atomic_write(out / "report.json", json.dumps(strict_json(result.report), indent=2,
-                                                                     default=json_default))
-    return paths
+    with output_set(out, "pmvs") as tmp:  # one set: a failure part-way leaves none of it
+        write_mesh(tmp / "mesh.ply", result.mesh)
+        paths["mesh"] = tmp / "mesh.ply"
+        if result.textured is not None:
+            paths["obj"] = export_obj(result.textured.mesh, tmp / f"{name}.obj")
+            paths["glb"] = export_glb(result.textured.mesh, tmp / f"{name}.glb")
+        if result.study:
+            paths["study"] = atomic_write(tmp / "study.json", json.dumps(strict_json(result.study), indent=2,
+                                                                            default=json_default))
+            for k, (render, photo, mask) in result.renders.items():
+                img = np.concatenate([photo, np.where(mask[..., None], render, 0.3 * photo)], axis=1)
+                ok, buf = cv2.imencode(".png", np.clip(img[..., ::-1], 0, 255).astype(np.uint8))
+                if ok:
+                    paths[f"heldout_{k}"] = atomic_write(tmp / f"heldout_{k}.png", buf.tobytes())
+        paths["report"] = atomic_write(tmp / "report.json", json.dumps(strict_json(result.report), indent=2,
+                                                                         default=json_default))
+    return {k: out / Path(v).name for k, v in paths.items()}

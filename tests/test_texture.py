@@ -289,6 +289,14 @@ def test_cli_texture_json_cameras(plane, tmp_path):
     assert (tmp_path / "texture" / "model.obj").is_file() and (tmp_path / "texture" / "model.glb").is_file()
     assert not list((tmp_path / "texture").glob(".tmp*"))
     assert main(["-q", "texture", "--mesh", str(tmp_path / "mesh.ply")]) == 2  # incomplete arguments
+    # a folder in the way of one output file: none of the set is written (the OBJ and pages without their MTL
+    # were, file by file), and the message names it
+    blocked = tmp_path / "blocked"
+    (blocked / "model.glb").mkdir(parents=True)
+    args = ["texture", "--mesh", str(tmp_path / "mesh.ply"), "--cameras", str(tmp_path / "cameras.json"),
+            "--images", str(tmp_path / "images"), "--max-page", "512", "--out", str(blocked)]
+    assert main(args) == 2
+    assert sorted(p.name for p in blocked.iterdir()) == ["model.glb"]
 
 
 # ----------------------------------------------------------------------------- synthetic grotto

@@ -20,15 +20,14 @@ from __future__ import annotations
 import glob
 import json
 import logging
-import os
 import re
-import shutil
 import time
 from pathlib import Path
 
 from ..cli import register
 from ..errors import InputError
 from ..jsonio import strict_json
+from ..outputs import output_set
 
 log = logging.getLogger("photoreg.texture")
 _IMG_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".JPG", ".JPEG", ".PNG", ".TIF", ".TIFF")
@@ -137,12 +136,7 @@ def run(args) -> int:
     report = res.report
     report["inputs"] = {"mesh": str(mesh_p), "cameras": str(cams_p), "images": str(img_d),
                         "views_used": [c.name for c in used]}
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = out / f".tmp-texture-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    try:
+    with output_set(out, "texture") as tmp:
         export_obj(res.mesh, tmp / f"{args.name}.obj")
         if not args.no_glb:
             export_glb(res.mesh, tmp / f"{args.name}.glb")
@@ -152,16 +146,12 @@ def run(args) -> int:
             report["heldout"] = {"view": holdout[0].name, **m}
         (tmp / "report.json").write_text(json.dumps(strict_json(report), indent=1, default=float))
         new = {f.name for f in tmp.iterdir()}
-        for f in sorted(tmp.iterdir(), key=lambda p: p.name == "report.json"):
-            os.replace(f, out / f.name)
-        # pages of an earlier run under this name that this one did not write (fewer or other pages)
-        for old in [*out.glob(f"{glob.escape(args.name)}*.png"), out / f"{args.name}.glb"]:
-            if old.name not in new and old.is_file() and re.fullmatch(re.escape(args.name) + r"(_\d+\.png|\.png|\.glb)",
-                                                                      old.name):
-                old.unlink()
-                log.info("removed %s (written by an earlier run, not by this one)", old)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    # pages of an earlier run under this name that this one did not write (fewer or other pages)
+    for old in [*out.glob(f"{glob.escape(args.name)}*.png"), out / f"{args.name}.glb"]:
+        if old.name not in new and old.is_file() and re.fullmatch(re.escape(args.name) + r"(_\d+\.png|\.png|\.glb)",
+                                                                  old.name):
+            old.unlink()
+            log.info("removed %s (written by an earlier run, not by this one)", old)
     pk = report["packing"]
     print(f"textured {report['faces']} faces from {report['views']} views: {report['charts']['charts']} charts, "
           f"{pk['pages']} page(s) {pk['page_sizes']}, occupancy {pk['occupancy_rectangles']:.2f}, "

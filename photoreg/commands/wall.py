@@ -27,8 +27,6 @@ import csv
 import io
 import json
 import logging
-import os
-import shutil
 import time
 from pathlib import Path
 
@@ -183,17 +181,13 @@ def write_outputs(res, out: Path, *, name: str = "wall", glb: bool = True, t0: f
     everything goes to a temporary folder first and is moved in at the end (``report.json`` last)."""
     import numpy as np
 
+    from ..outputs import output_set
     from ..planar.wall import draw_control_points
     from ..texture import export_glb, export_obj
 
     rep = res.report
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = out / f".tmp-wall-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    try:
+    with output_set(out, "wall") as tmp:
         _atomic_png(tmp / "mosaic.png", res.mosaic.image)
         lab = res.mosaic.labels.astype(np.int32) + 1
         _atomic_png(tmp / "mosaic_labels.png", lab.astype(np.uint8 if lab.max() < 256 else np.uint16))
@@ -209,10 +203,6 @@ def write_outputs(res, out: Path, *, name: str = "wall", glb: bool = True, t0: f
         if t0 is not None:
             rep["times_s"]["export"] = round(time.perf_counter() - t0 - rep["times_s"]["total"], 3)
         (tmp / "report.json").write_text(json.dumps(strict_json(rep), indent=1, default=float))
-        for f in sorted(tmp.iterdir(), key=lambda q: q.name == "report.json"):
-            os.replace(f, out / f.name)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return out
 
 
