@@ -71,6 +71,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from .config import bounded, check_bounds
 from .errors import ConfigError, InputError
 
 log = logging.getLogger(__name__)
@@ -94,76 +95,76 @@ class MatchConfig:
     """Options of :func:`match_images` / :func:`guided_match` (TOML table ``[match]``)."""
 
     #: pyramid levels above full resolution: SIFT runs on the image downscaled by 2**levels
-    levels: int = 2
+    levels: int = bounded(2, ge=0, le=6)
     #: fewer levels are used where the top level's longer side would fall below this (small images)
-    min_top_size: int = 480
+    min_top_size: int = bounded(480, ge=16)
     rootsift: bool = True
     #: Lowe ratio (nearest / second-nearest descriptor distance)
-    ratio: float = 0.8
+    ratio: float = bounded(0.8, gt=0, le=1)
     #: keep only matches that are each other's nearest neighbour
     mutual: bool = True
     #: SIFT features per image at the top level (strongest kept; 0 = no limit)
-    max_features: int = 8000
+    max_features: int = bounded(8000, ge=0)
     #: SIFT contrast threshold (OpenCV default 0.04; lower finds more features in low-contrast renders)
-    contrast_threshold: float = 0.04
+    contrast_threshold: float = bounded(0.04, gt=0)
     #: descriptor matcher: FLANN randomized k-d trees or brute force
     matcher: Literal["flann", "bf"] = "flann"
-    flann_trees: int = 4
-    flann_checks: int = 64
+    flann_trees: int = bounded(4, ge=1)
+    flann_checks: int = bounded(64, ge=1)
     #: preprocessing of both images before SIFT
     preprocess: Preprocess = "none"
-    clahe_clip: float = 3.0
-    clahe_tiles: int = 8
+    clahe_clip: float = bounded(3.0, gt=0)
+    clahe_tiles: int = bounded(8, ge=1)
     #: refine every propagated match by NCC at full resolution
     ncc: bool = True
     #: template side in pixels (odd) at full resolution of image A
-    ncc_template: int = 21
+    ncc_template: int = bounded(21, ge=5)
     #: search radius in pixels (in A's frame) around the propagated position
-    ncc_search: int = 8
+    ncc_search: int = bounded(8, ge=1)
     #: minimum NCC peak
-    ncc_min: float = 0.7
+    ncc_min: float = bounded(0.7, ge=-1, le=1)
     #: drop a match whose second local NCC maximum reaches this fraction of the peak (ambiguous)
-    ncc_ambiguity: float = 0.9
+    ncc_ambiguity: float = bounded(0.9, gt=0, le=1)
     #: warp of B's window into A's frame: the scale ratio and orientation difference of the SIFT keypoints,
     #: per match ("similarity"), as the median over the ``ncc_warp_neighbors`` nearest seeds ("local"), as the
     #: median over all seeds ("global"), or none
     ncc_warp: Literal["local", "similarity", "global", "none"] = "local"
-    ncc_warp_neighbors: int = 12
+    ncc_warp_neighbors: int = bounded(12, ge=1)
     #: correlate grey values, gradient magnitudes, or high-passed grey values (grey minus its Gaussian blur of
     #: ``ncc_highpass_sigma``: removes shading and other slow radiometric differences between the images)
     ncc_preprocess: Literal["none", "gradient", "highpass"] = "none"
-    ncc_highpass_sigma: float = 4.0
+    ncc_highpass_sigma: float = bounded(4.0, gt=0)
     #: templates with a grey-value standard deviation below this (0..255 scale) are not matched
-    ncc_min_std: float = 2.0
+    ncc_min_std: float = bounded(2.0, ge=0)
     #: minimum fraction of valid (unmasked) pixels in the template and in B's window at the peak
-    ncc_min_valid: float = 0.8
+    ncc_min_valid: float = bounded(0.8, ge=0, le=1)
     #: guided matching: minimum distance (A pixels) between the corners searched (0: ¾ of the template half-size)
-    guided_spacing_px: float = 0.0
+    guided_spacing_px: float = bounded(0.0, ge=0)
     #: guided matching: forward–backward check — B's template at the match is searched back in A and the match is
     #: dropped when it lands more than this many A pixels from where it started (0: no check)
-    ncc_backward_px: float = 0.0
+    ncc_backward_px: float = bounded(0.0, ge=0)
     #: NCC passes: the second re-centres the window on the sub-pixel peak and fits again
-    ncc_iterations: int = 2
+    ncc_iterations: int = bounded(2, ge=1)
     #: least-squares matching after NCC: affine shape + linear radiometry per patch (higher precision)
     lsm: bool = True
-    lsm_iterations: int = 10
+    lsm_iterations: int = bounded(10, ge=1)
     #: drop LSM results whose a-posteriori position standard deviation exceeds this (A pixels)
-    lsm_max_sigma: float = 0.3
+    lsm_max_sigma: float = bounded(0.3, gt=0)
     #: what to do with matches where LSM fails: "drop" them or "keep" the NCC position
     lsm_fallback: Literal["drop", "keep"] = "drop"
     #: geometric verification of the final matches
     verify: Verify = "fundamental"
     ransac_method: Literal["magsac", "ransac", "usac_default", "usac_accurate", "lmeds"] = "magsac"
     #: RANSAC threshold in full-resolution pixels (epipolar distance or homography transfer error)
-    ransac_threshold: float = 1.0
-    ransac_confidence: float = 0.9999
-    ransac_max_iters: int = 10000
+    ransac_threshold: float = bounded(1.0, gt=0)
+    ransac_confidence: float = bounded(0.9999, gt=0, lt=1)
+    ransac_max_iters: int = bounded(10000, ge=1)
     #: fewer matches than this before verification → empty result
-    min_matches: int = 8
+    min_matches: int = bounded(8, ge=1)
     #: features are kept this many full-resolution pixels away from masked pixels
-    mask_margin: int = 8
+    mask_margin: int = bounded(8, ge=0)
     #: random seed (FLANN trees, RANSAC) for reproducible results
-    seed: int = 0
+    seed: int = bounded(0, ge=0)
 
     def __post_init__(self):
         def _chk(name, allowed):
@@ -177,27 +178,9 @@ class MatchConfig:
         _chk("matcher", _MATCHER)
         _chk("ncc_preprocess", _NCC_PRE)
         _chk("ncc_warp", _WARP)
-        if not (isinstance(self.levels, int) and 0 <= self.levels <= 6):
-            raise ConfigError(f"levels must be an integer in 0..6, got {self.levels!r}", field="match.levels")
-        if not 0 < self.ratio <= 1:
-            raise ConfigError(f"ratio must be in (0, 1], got {self.ratio}", field="match.ratio")
-        if self.ncc_template < 5 or self.ncc_template % 2 == 0:
-            raise ConfigError(f"ncc_template must be odd and ≥ 5, got {self.ncc_template}",
-                              field="match.ncc_template")
-        if self.ncc_search < 1:
-            raise ConfigError(f"ncc_search must be ≥ 1, got {self.ncc_search}", field="match.ncc_search")
-        if not -1 <= self.ncc_min <= 1:
-            raise ConfigError(f"ncc_min must be in [-1, 1], got {self.ncc_min}", field="match.ncc_min")
-        if self.ransac_threshold <= 0:
-            raise ConfigError(f"ransac_threshold must be > 0, got {self.ransac_threshold}",
-                              field="match.ransac_threshold")
-        if self.ncc_iterations < 1:
-            raise ConfigError("ncc_iterations must be ≥ 1", field="match.ncc_iterations")
-        if not self.ncc_highpass_sigma > 0:
-            raise ConfigError(f"ncc_highpass_sigma must be > 0, got {self.ncc_highpass_sigma}",
-                              field="match.ncc_highpass_sigma")
-        if not (self.ncc_backward_px >= 0 and self.guided_spacing_px >= 0):
-            raise ConfigError("ncc_backward_px and guided_spacing_px must be ≥ 0", field="match.ncc_backward_px")
+        check_bounds(self, "match")
+        if self.ncc_template % 2 == 0:
+            raise ConfigError(f"ncc_template must be odd, got {self.ncc_template}", field="match.ncc_template")
 
     def replace(self, **changes) -> MatchConfig:
         return dataclasses.replace(self, **changes)

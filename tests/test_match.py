@@ -329,3 +329,45 @@ def test_matches_container_roundtrip():
     assert d["n_matches"] == 4 and d["n_inliers"] == 3 and json.dumps(d)
     e = Matches.empty("nothing")
     assert len(e) == 0 and e.reason == "nothing" and e.pts_a.shape == (0, 2)
+
+
+@pytest.mark.parametrize("toml, field", [
+    ("[match]\nlevels = true\n", "[match.levels] expected an integer, got the boolean"),
+    ("[match]\nratio = nan\n", "[match.ratio] expected a number, got nan"),
+    ("[match]\nmax_features = -1\n", "[match.max_features] must be an integer ≥ 0"),
+    ("[match]\nflann_checks = -4\n", "[match.flann_checks] must be an integer ≥ 1"),
+    ("[match]\nflann_trees = 0\n", "[match.flann_trees] must be an integer ≥ 1"),  # was a cv2.error
+    ("[match]\nransac_confidence = 7\n", "[match.ransac_confidence] must be a number > 0 and < 1"),
+    ("[match]\nmin_matches = -3\n", "[match.min_matches]"),
+])
+def test_match_config_types_and_ranges_are_checked(tmp_path, toml, field):
+    """A boolean is not a number, NaN not a value, and every numeric field has its range (they ran, or crashed
+    in OpenCV)."""
+    from photoreg.config import from_dict, load_toml
+
+    p = tmp_path / "m.toml"
+    p.write_text(toml)
+    with pytest.raises(ConfigError) as e:
+        from_dict(MatchConfig, load_toml(p)["match"], source=p, prefix="match")
+    assert field in str(e.value) and "m.toml" in str(e.value), str(e.value)
+
+
+def test_match_cli_config_file_and_flag_errors(tmp_path):
+    """A non-table [match], a typo'd table, a non-UTF-8 file (tracebacks or ignored) and ``--threshold nan``
+    (it ran) are refused, naming the file and the field, before any output."""
+    img = tmp_path / "a.png"
+    cv2.imwrite(str(img), np.full((64, 64), 90, np.uint8))
+    out = tmp_path / "out"
+    cases = [("match = 5\n", "[match] must be a table"), ("[matchh]\nlevels = 2\n", "[matchh] unknown table"),
+             (b"\xff\xfe[match]\n", "not UTF-8")]
+    for i, (text, want) in enumerate(cases):
+        cfg = tmp_path / f"c{i}.toml"
+        cfg.write_bytes(text if isinstance(text, bytes) else text.encode())
+        r = subprocess.run([sys.executable, "-m", "photoreg", "match", str(img), str(img), "--config", str(cfg),
+                            "--out", str(out)], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and want in r.stderr and f"c{i}.toml" in r.stderr, r.stderr
+        assert "Traceback" not in r.stderr and not out.exists()
+    r = subprocess.run([sys.executable, "-m", "photoreg", "match", str(img), str(img), "--threshold", "nan",
+                        "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "[--threshold] must be a number > 0, got nan" in r.stderr, r.stderr
+    assert not out.exists()

@@ -56,16 +56,23 @@ def run(args) -> int:
     mask_b = None if args.mask_b is None else read_image(args.mask_b, "mask B")
     cfg = MatchConfig.preset(args.preset)
     if args.config is not None:
-        from ..config import from_dict, load_toml
+        from ..config import check_tables, from_dict, load_toml
 
         data = load_toml(args.config)
+        check_tables(data, ["match"], args.config)
         cfg = from_dict(MatchConfig, {**dataclasses.asdict(cfg), **data.get("match", {})}, source=args.config,
                         prefix="match")
     over = {k: v for k, v in (("levels", args.levels), ("preprocess", args.preprocess), ("verify", args.verify),
                               ("ransac_threshold", args.threshold)) if v is not None}
     if args.no_ncc:
         over["ncc"] = False
-    cfg = cfg.replace(**over)
+    try:
+        cfg = cfg.replace(**over)
+    except InputError as e:  # a command-line value (NaN, out of range): name its flag
+        flag = {"match.levels": "--levels", "match.ransac_threshold": "--threshold"}.get(e.field)
+        if flag is None:
+            raise
+        raise InputError(e.message, field=flag) from None
     for mask, img, which in ((mask_a, img_a, "A"), (mask_b, img_b, "B")):
         if mask is not None and mask.shape[:2] != img.shape[:2]:
             raise InputError(f"mask {which} is {mask.shape[1]}×{mask.shape[0]}, image {which} is "
