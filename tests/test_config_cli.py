@@ -189,6 +189,12 @@ def test_cli_info_reads_camera_folders_and_glb(tmp_path):
     ('[register]\nattribute = "banana"\n', "[register.attribute]"),
     ("[register]\nmax_control = -5\n", "[register.max_control]"),
     ("[register]\nseeds = 0\n", "[register.seeds]"),
+    ('[texture]\nselection = "bogus"\n', "[texture.selection] 'bogus' is not one of"),  # [texture] was not read
+    ("[texture]\nfoo = 1\n", "[texture.foo] unknown key"),
+    ("[pmvs]\nfoo = 1\n", "[pmvs] the pmvs command reads no project file"),
+    ("[register]\nformats = [[1]]\n", "[register.formats[0]] expected str"),  # TypeError unhashable
+    ("[register]\nseeds = true\n", "[register.seeds] expected an integer, got the boolean"),  # ran with 1 seed
+    ('[register]\ndirect = {max_rounds = "x"}\n', "[register.direct.max_rounds] expected int"),  # ran
 ])
 def test_register_config_errors_name_the_file_and_key_before_any_work(tmp_path, toml, want):
     """They were tracebacks ([sfm] unknown key, a non-table), or an SfM failure after the photos were read
@@ -297,3 +303,51 @@ def test_register_control_point_files_are_checked_before_sfm(tmp_path, shared_da
     (proj / "control_points" / "notes.txt").write_text("picked in CloudCompare\n")  # passed over
     r = _cli("register", str(proj))
     assert r.returncode == 2 and "typo: pixel (70.5, 20) is outside the 64×64 photo" in r.stderr, r.stderr
+
+
+def test_from_dict_types_booleans_nan_and_list_elements():
+    @dataclass
+    class _T:
+        n: int = 1
+        x: float = 1.0
+        names: list[str] | None = None
+        pair: tuple = (1, 2)
+
+    for bad, want in (({"n": True}, "[n] expected an integer, got the boolean True"),
+                      ({"x": False}, "[x] expected a number, got the boolean False"),
+                      ({"x": float("nan")}, "[x] expected a number, got nan"),
+                      ({"x": "1.5"}, "[x] expected float"),
+                      ({"names": ["a", 3]}, "[names[1]] expected str, got 3")):
+        with pytest.raises(ConfigError) as e:
+            from_dict(_T, bad, source="c.toml")
+        assert want in str(e.value) and "c.toml" in str(e.value), str(e.value)
+    t = from_dict(_T, {"n": 2, "x": 3, "names": ["a"], "pair": [3, 4]})  # a TOML array fills a tuple field
+    assert t.x == 3.0 and t.names == ["a"] and t.pair == (3, 4)
+
+
+def test_a_non_utf8_config_names_the_file(tmp_path):
+    p = tmp_path / "bin.toml"
+    p.write_bytes(b"\xff\xfe[match]\n")
+    with pytest.raises(ConfigError, match="bin.toml: not UTF-8"):
+        load_toml(p)
+
+
+def test_texture_project_reads_and_checks_its_texture_table(tmp_path):
+    """``texture PROJECT`` took its options from the command line only: a [texture] table (typo or not) was
+    ignored, exit 0. Now it is read (flags override it) and checked before any work; nothing is written."""
+    from photoreg.pipeline import read_project_config
+    from photoreg.texture import TextureConfig
+
+    proj = tmp_path / "p"
+    (proj / "photos").mkdir(parents=True)
+    (proj / "mesh.ply").write_text("")
+    (proj / "cameras.json").write_text("[]")
+    (proj / "photoreg.toml").write_text('[texture]\nselection = "bogus"\n')
+    r = _cli("texture", str(proj))
+    assert r.returncode == 2 and "photoreg.toml: [texture.selection] 'bogus' is not one of" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and not (proj / "texture").exists()
+    (proj / "photoreg.toml").write_text('[texture]\nselection = "cost"\nmax_page = 1024\n[register]\nseeds = 2\n')
+    data = read_project_config(proj / "photoreg.toml")
+    assert from_dict(TextureConfig, data["texture"]).selection == "cost"
+    r = _cli("texture", str(proj), "--max-page", "100")  # a flag's bad value names the flag
+    assert r.returncode == 2 and "[--max-page] max_page must be a power of two" in r.stderr, r.stderr

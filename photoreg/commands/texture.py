@@ -17,6 +17,7 @@ warning. ``--holdout NAME`` textures without that view and scores the result in 
 
 from __future__ import annotations
 
+import dataclasses
 import glob
 import json
 import logging
@@ -40,9 +41,10 @@ def add_arguments(p):
                    "XML, Bundler, OpenCV JSON, transforms.json, or register's cameras/ folder")
     p.add_argument("--images", type=Path, help="folder of the photos")
     p.add_argument("--out", type=Path, help="output folder (default PROJECT/texture)")
-    p.add_argument("--selection", choices=["mrf", "cost", "region"], default="mrf")
-    p.add_argument("--texel-scale", type=float, default=1.0, help="texels per photo pixel (default 1)")
-    p.add_argument("--max-page", type=int, default=8192, help="page side limit, a power of two (default 8192)")
+    p.add_argument("--selection", choices=["mrf", "cost", "region"], help="view selection (default: the project's "
+                   "[texture] selection, else mrf)")
+    p.add_argument("--texel-scale", type=float, help="texels per photo pixel (default 1)")
+    p.add_argument("--max-page", type=int, help="page side limit, a power of two (default 8192)")
     p.add_argument("--no-level", action="store_true", help="skip global seam leveling")
     p.add_argument("--no-blend", action="store_true", help="skip multi-band blending")
     p.add_argument("--adjust", action="store_true", help="automatic local misalignment correction along seams")
@@ -107,9 +109,24 @@ def run(args) -> int:
         if not (args.mesh and args.cameras and args.images and args.out):
             raise InputError("give a PROJECT folder, or all of --mesh, --cameras, --images and --out")
         mesh_p, cams_p, img_d, out = args.mesh, args.cameras, args.images, args.out
-    edits = read_uv_edits(args.uv_edits) if args.uv_edits else []
-    cfg = TextureConfig(selection=args.selection, texel_scale=args.texel_scale, max_page=args.max_page,
-                        level=not args.no_level, blend=not args.no_blend, adjust=args.adjust, uv_edits=edits)
+    cfg = TextureConfig()
+    if args.project is not None:  # the project's [texture] table (every table of the file checked)
+        from ..config import from_dict
+        from ..pipeline import read_project_config
+
+        toml = args.project / "photoreg.toml"
+        cfg = from_dict(TextureConfig, read_project_config(toml).get("texture", {}), source=toml, prefix="texture")
+    over = {k: v for k, v in (("selection", args.selection), ("texel_scale", args.texel_scale),
+                              ("max_page", args.max_page)) if v is not None}
+    over.update({k: False for k, flag in (("level", args.no_level), ("blend", args.no_blend)) if flag})
+    if args.adjust:
+        over["adjust"] = True
+    if args.uv_edits:
+        over["uv_edits"] = read_uv_edits(args.uv_edits)
+    try:
+        cfg = dataclasses.replace(cfg, **over)
+    except InputError as e:  # a command-line value: name its flag
+        raise InputError(e.message, field="--" + (e.field or "").replace("_", "-")) from None
     if not img_d.is_dir():
         raise InputError("image folder not found", path=img_d)
     mesh = read_mesh(mesh_p)

@@ -61,13 +61,12 @@ def add_arguments(p):
 
 
 def _load_config(project: Path):
-    from ..config import from_dict, load_toml
+    from ..config import from_dict
+    from ..pipeline import read_project_config
     from ..planar.wall import WallConfig
 
     path = project / "photoreg.toml"
-    if not path.is_file():
-        return WallConfig()
-    return from_dict(WallConfig, load_toml(path).get("wall", {}), source=path, prefix="wall")
+    return from_dict(WallConfig, read_project_config(path).get("wall", {}), source=path, prefix="wall")
 
 
 def _load_intrinsics(path: Path, photo_names: list[str]):

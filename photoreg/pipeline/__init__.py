@@ -20,6 +20,7 @@ plus the step's configuration) runs again, and so do the steps after it.
 from __future__ import annotations
 
 import hashlib
+import importlib
 import json
 import logging
 import os
@@ -29,7 +30,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..errors import InputError
+from ..errors import ConfigError, InputError
 from ..jsonio import json_default as _json_default
 from ..jsonio import strict_json
 
@@ -38,6 +39,36 @@ log = logging.getLogger(__name__)
 PHOTO_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp"}
 SCAN_SUFFIXES = {".e57", ".ptx", ".las", ".laz", ".ply", ".pts", ".xyz"}
 MESH_SUFFIXES = {".ply", ".obj"}
+
+
+#: the tables of a project's photoreg.toml and the options class that checks each ("module", "class"); the
+#: pmvs command takes a PMVS folder and its options on the command line, so there is no [pmvs] table
+PROJECT_TABLES = {
+    "register": ("photoreg.pipeline.register", "RegisterConfig"),
+    "sfm": ("photoreg.sfm", "SfMConfig"),
+    "wall": ("photoreg.planar.wall", "WallConfig"),
+    "texture": ("photoreg.texture", "TextureConfig"),
+}
+
+
+def read_project_config(path: Path) -> dict:
+    """The tables of a project's ``photoreg.toml`` (no file: none). Every table is checked against its options
+    class whichever command reads the file, so a typo in the ``[texture]`` table stops ``register`` too, before
+    any work; unknown tables are errors that list the valid ones."""
+    from ..config import check_tables, from_dict, load_toml
+
+    path = Path(path)
+    if not path.is_file():
+        return {}
+    data = load_toml(path)
+    if "pmvs" in data and "pmvs" not in PROJECT_TABLES:
+        raise ConfigError("the pmvs command reads no project file (its options are command-line flags, see photoreg "
+                          "pmvs --help): remove this table", path=path, field="pmvs")
+    check_tables(data, PROJECT_TABLES, path)
+    for name, (mod, cls) in PROJECT_TABLES.items():
+        if name in data:
+            from_dict(getattr(importlib.import_module(mod), cls), data[name], source=path, prefix=name)
+    return data
 
 
 @dataclass

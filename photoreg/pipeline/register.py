@@ -75,7 +75,7 @@ class RegisterConfig:
     #: centre; a 2 px error there turned into a 0.26° rotation error on the synthetic grotto)
     refine_principal_point: bool = True
     #: camera file formats written to cameras/
-    formats: list = field(default_factory=lambda: list(CAMERA_FORMATS))
+    formats: list[str] = field(default_factory=lambda: list(CAMERA_FORMATS))
     #: photos SfM could not place get the automatic viewpoint search against the scan (minutes each);
     #: false: they are skipped with SfM's reason
     search_unplaced: bool = True
@@ -93,7 +93,7 @@ class RegisterConfig:
     #: than this, i.e. where features are weak; otherwise it is reported as a check
     direct_min_control: int = 50
     #: photos to refine directly (None: all registered)
-    direct_photos: list | None = None
+    direct_photos: list[str] | None = None
     #: photoreg.refine.DirectConfig overrides (e.g. {max_rounds = 2})
     direct: dict = field(default_factory=dict)
 
@@ -105,14 +105,10 @@ class RegisterConfig:
         if self.seed_start not in ("auto", "station", "search"):
             raise InputError(f"seed_start {self.seed_start!r} is not one of auto, station, search",
                              field="register.seed_start")
+        from ..config import from_dict
         from ..refine import DirectConfig
 
-        valid = [f.name for f in dataclasses.fields(DirectConfig)]
-        unknown = sorted(set(self.direct) - set(valid))
-        if unknown:
-            raise InputError(f"unknown direct refinement key(s) {unknown}; valid: {', '.join(valid)}",
-                             field="register.direct")
-        DirectConfig(**self.direct)  # validates the values
+        from_dict(DirectConfig, self.direct, prefix="register.direct")  # unknown keys, types and values
         if self.direct_min_control < 0:
             raise InputError(f"direct_min_control must be ≥ 0, got {self.direct_min_control}",
                              field="register.direct_min_control")
@@ -131,32 +127,18 @@ class RegisterConfig:
         if self.locate_max_size is not None and self.locate_max_size < 64:
             raise InputError(f"locate_max_size must be ≥ 64 or None, got {self.locate_max_size}",
                              field="register.locate_max_size")
-        from ..config import from_dict
         from ..sfm import SfMConfig
 
         from_dict(SfMConfig, self.sfm, prefix="sfm")  # [sfm]: unknown keys, types and values, before any work
 
 
 def load_config(project: Project) -> RegisterConfig:
-    from ..config import from_dict, load_toml
+    from ..config import from_dict
+    from . import read_project_config
 
-    if not project.config_path.is_file():
-        return RegisterConfig()
-    data = load_toml(project.config_path)
-    tables = ("register", "sfm", "wall", "texture", "pmvs")  # wall / texture / pmvs are read by their commands
-    unknown = sorted(set(data) - set(tables))
-    if unknown:
-        from ..errors import ConfigError
-
-        raise ConfigError(f"unknown table(s) {unknown}; valid tables: {', '.join(tables)}",
-                          path=project.config_path, field=unknown[0])
-    for t in ("register", "sfm"):
-        if t in data and not isinstance(data[t], dict):
-            from ..errors import ConfigError
-
-            raise ConfigError(f"must be a table, got {data[t]!r}", path=project.config_path, field=t)
+    data = read_project_config(project.config_path)  # every table checked, unknown tables refused
     reg = dict(data.get("register", {}))
-    if "sfm" in data:  # checked by RegisterConfig (errors name the file through from_dict)
+    if "sfm" in data:
         reg["sfm"] = data["sfm"]
     return from_dict(RegisterConfig, reg, source=project.config_path, prefix="register")
 

@@ -29,9 +29,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..config import bounded, check_bounds
 from ..errors import InputError
 from ..mesh import Mesh
-from .adjust import adjust_seams, apply_uv_edits, read_uv_edits
+from .adjust import _check_edit, adjust_seams, apply_uv_edits, read_uv_edits
 from .atlas import Charts, Packing, build_charts, pack_charts
 from .bake import bake, face_colors, fill_colors, make_frames
 from .blend import apply_view_gains, blend, level_seams, view_gains
@@ -54,29 +55,37 @@ class TextureConfig:
     """Options of :func:`texture_mesh` (the ``[texture]`` table of a project configuration)."""
 
     selection: str = "mrf"  # "mrf" | "cost" | "region"
-    smoothness: float = 0.1  # MRF Potts weight per shared edge (data term is in [0, 1] per face)
+    smoothness: float = bounded(0.1, ge=0)  # MRF Potts weight per shared edge (data term is in [0, 1] per face)
     mrf_data: str = "cost"  # MRF data term: "cost" (the seed-000 cost), "gmi" (area × sharpness) or "area"
     cost_weights: tuple = (1.0, 1.0, 1.0)  # seed-000 weights (angle, brightness, centre distance)
-    region_angle_deg: float = 30.0  # seed-001 smoothness constraint of the region growing
+    region_angle_deg: float = bounded(30.0, gt=0, le=180)  # seed-001 smoothness constraint of the region growing
     texel_scale: float = 1.0  # texels per photo pixel
-    max_texels: float = 4.0e8  # the texel scale is lowered until the charts fit this many texels
+    max_texels: float = bounded(4.0e8, gt=0)  # the texel scale is lowered until the charts fit this many texels
     max_page: int = 8192  # page side limit (power of two)
-    padding: int = 4  # gutter of real image content around every chart, texels
-    depth_max_side: int = 1024  # resolution of the visibility depth maps
-    depth_tolerance: float = 0.01  # relative depth tolerance of the occlusion test
+    padding: int = bounded(4, ge=0)  # gutter of real image content around every chart, texels
+    depth_max_side: int = bounded(1024, ge=16)  # resolution of the visibility depth maps
+    depth_tolerance: float = bounded(0.01, gt=0)  # relative depth tolerance of the occlusion test
     level: bool = True  # global seam leveling (per-chart gain/offset along seams)
     view_gains: bool = True  # with level: first bring every photo to a common exposure / white balance
     blend: bool = True  # multi-band blending across seams
-    blend_levels: int = 5  # pyramid levels of the reduced frames: the lowest band mixes over ~2^(levels+2) texels
-    blend_downscale: int = 6  # the blend is computed on frames reduced this many times (cost ∝ 1/downscale²)
+    #: pyramid levels of the reduced frames: the lowest band mixes over ~2^(levels+2) texels
+    blend_levels: int = bounded(5, ge=1)
+    #: the blend is computed on frames reduced this many times (cost ∝ 1/downscale²)
+    blend_downscale: int = bounded(6, ge=1)
     adjust: bool = False  # automatic local misalignment correction along seams
-    adjust_radius_px: float = 40.0  # influence radius of the automatic correction (photo pixels)
-    adjust_max_shift_px: float = 6.0  # larger estimated shifts are rejected as outliers
+    adjust_radius_px: float = bounded(40.0, gt=0)  # influence radius of the automatic correction (photo pixels)
+    adjust_max_shift_px: float = bounded(6.0, gt=0)  # larger estimated shifts are rejected as outliers
     uv_edits: list = field(default_factory=list)  # manual edits: [{point, displacement|pixels, radius, view?}]
-    fill_cell: int = 4  # texels of each constant-colour cell of a face no view sees
-    seed: int = 0
+    fill_cell: int = bounded(4, ge=1)  # texels of each constant-colour cell of a face no view sees
+    seed: int = bounded(0, ge=0)
 
     def __post_init__(self):
+        check_bounds(self)
+        for i, e in enumerate(self.uv_edits):
+            _check_edit(e, i)
+        for name, valid in (("selection", ("mrf", "cost", "region")), ("mrf_data", ("cost", "gmi", "area"))):
+            if getattr(self, name) not in valid:
+                raise InputError(f"{getattr(self, name)!r} is not one of {list(valid)}", field=name)
         mp = self.max_page
         if not isinstance(mp, int) or mp < 256 or mp & (mp - 1):
             raise InputError(f"max_page must be a power of two ≥ 256, got {mp}", field="max_page")
