@@ -439,16 +439,58 @@ class Camera:
 
     @classmethod
     def from_dict(cls, d: dict, source=None) -> Camera:
+        """A camera from a :meth:`to_dict` mapping (a camera file's entry, ``source`` names the file in errors).
+
+        The values are typed as JSON writes them: numbers (a boolean or a string is not one), finite, and ``R``
+        a rotation (RᵀR = I and det R = +1 within 1e-5, i.e. float noise of a written file)."""
+        if not isinstance(d, dict):
+            raise InputError(f"expected a camera object, got {d!r}"[:200], path=source)
+        if not isinstance(d.get("name", ""), str):
+            raise InputError(f"expected the camera's name as a string, got {d['name']!r}"[:200], path=source,
+                             field="name")
+        label = f"camera {d['name']!r}: " if d.get("name") else ""
+        for k, what in _DICT_FIELDS.items():
+            if k in d and not (_number(d[k]) if k in _SCALARS else _numbers(d[k])):
+                raise InputError(f"{label}expected {what}, got {d[k]!r}"[:240], path=source, field=k)
         try:
-            return cls(d["width"], d["height"], d["fx"], d["fy"], d["cx"], d["cy"],
-                       d.get("dist", np.zeros(5)), d.get("R", np.eye(3)), d.get("t", np.zeros(3)),
-                       d.get("name", ""))
+            cam = cls(d["width"], d["height"], d["fx"], d["fy"], d["cx"], d["cy"],
+                      d.get("dist", np.zeros(5)), d.get("R", np.eye(3)), d.get("t", np.zeros(3)),
+                      d.get("name", ""))
         except KeyError as e:
             raise InputError(f"camera entry lacks field {e.args[0]!r}; expected width, height, fx, fy, "
                              "cx, cy and optionally dist, R, t", path=source, field=e.args[0]) from None
         except InputError as e:
             if e.path is not None or source is None:
                 raise
-            raise InputError(e.message, path=source, field=e.field) from None
+            raise InputError(label + e.message, path=source, field=e.field) from None
         except (TypeError, ValueError) as e:
             raise InputError(f"camera entry is malformed: {e}", path=source) from None
+        for k in ("dist", "R", "t"):
+            if not np.isfinite(getattr(cam, k)).all():
+                raise InputError(f"{label}{k} has non-finite values: {getattr(cam, k).tolist()}", path=source,
+                                 field=k)
+        err = float(np.abs(cam.R.T @ cam.R - np.eye(3)).max())
+        det = float(np.linalg.det(cam.R))
+        if not (err <= 1e-5 and abs(det - 1.0) <= 1e-5):
+            raise InputError(f"{label}R is not a rotation (RᵀR ≠ I or det ≠ +1): max |RᵀR − I| = {err:.3g}, "
+                             f"det = {det:.6g}", path=source, field="R")
+        return cam
+
+
+_SCALARS = ("width", "height", "fx", "fy", "cx", "cy")
+_DICT_FIELDS = {"width": "a whole number of pixels", "height": "a whole number of pixels",
+                "fx": "a number (pixels)", "fy": "a number (pixels)", "cx": "a number (pixels)",
+                "cy": "a number (pixels)", "dist": "a list of up to 5 numbers (k1 k2 p1 p2 k3)",
+                "R": "a 3×3 rotation matrix (3 lists of 3 numbers)", "t": "3 numbers (translation)"}
+
+
+def _number(v) -> bool:
+    """A JSON number: booleans and strings are not."""
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+
+
+def _numbers(v) -> bool:
+    """A (nested) list or array of numbers."""
+    if isinstance(v, np.ndarray):
+        return v.dtype.kind in "iuf"
+    return isinstance(v, (list, tuple)) and all(_number(x) or _numbers(x) for x in v)

@@ -822,8 +822,9 @@ def _finish(rs: RenderScan, vals: np.ndarray, kind: str, jbuf: np.ndarray, depth
 def _check_camera(camera):
     if not isinstance(camera, Camera):
         raise InputError(f"expected a Camera, got {type(camera).__name__}", field="camera")
-    if not (np.isfinite(camera.R).all() and np.isfinite(camera.t).all() and np.isfinite(camera.dist).all()):
-        raise InputError(f"camera {camera.name!r} has a non-finite pose or distortion", field="R/t")
+    for k in ("R", "t", "dist"):
+        if not np.isfinite(getattr(camera, k)).all():
+            raise InputError(f"camera {camera.name!r} has non-finite values in {k}", field=k)
 
 
 def _normalized_bounds(camera: Camera, margin: float = 2.0):

@@ -722,3 +722,47 @@ def test_colmap_points_with_tracks_read_by_pycolmap(tmp_path, binary):
         assert np.abs(proj - (cams[iid - 1].project(X[pid]) + 0.5)).max() < 1e-6
     errs = np.array([p.error for p in rec.points3D.values()])
     assert 0.1 < np.median(errs[seen > 0]) < 0.8  # the 0.3 px noise
+
+
+def _cam_dict(**over):
+    d = {"name": "photo.png", "width": 320, "height": 240, "fx": 277.1, "fy": 277.1, "cx": 159.5, "cy": 119.5,
+         "dist": [0.0] * 5, "R": [[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]], "t": [0.0, 1.0, 0.0]}
+    d.update(over)
+    return d
+
+
+@pytest.mark.parametrize("over, field, want", [
+    ({"fx": "277.1"}, "fx", "expected a number (pixels), got '277.1'"),  # was accepted
+    ({"fx": True, "width": True}, "width", "expected a whole number of pixels, got True"),  # a 1×1 camera, f=1
+    ({"t": [0, True, 0]}, "t", "expected 3 numbers"),
+    ({"name": 5}, "name", "as a string"),
+    ({"R": [[2.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]]}, "R", "R is not a rotation (RᵀR ≠ I or det ≠ +1)"),
+    ({"R": [[0.0] * 3] * 3}, "R", "R is not a rotation"),
+    ({"R": [[-1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]]}, "R", "det = -1"),  # a reflection
+    ({"dist": [float("nan"), 0, 0, 0, 0]}, "dist", "dist has non-finite values"),  # was "[R/t]", no file
+    ({"t": [float("nan"), 0, 0]}, "t", "t has non-finite values"),
+])
+def test_camera_json_values_are_typed_and_r_is_a_rotation(tmp_path, over, field, want):
+    """The one camera reader (read_camera_file / read_posed_cameras → Camera.from_dict) names the file, the
+    field and the camera."""
+    from photoreg.formats.cameras import read_camera_file, read_posed_cameras
+
+    p = tmp_path / "cam.json"
+    p.write_text(json.dumps(_cam_dict(**over)))
+    for read in (read_camera_file, read_posed_cameras):
+        with pytest.raises(InputError) as e:
+            read(p)
+        assert want in str(e.value) and e.value.field == field and e.value.path == str(p), str(e.value)
+
+
+def test_camera_json_tolerates_float_noise_in_r_and_names_a_bad_list_entry(tmp_path):
+    from photoreg.formats.cameras import read_camera_file, read_posed_cameras
+
+    R = rotation_from_rvec([0.3, -0.2, 0.1])
+    p = tmp_path / "cams.json"
+    p.write_text(json.dumps([_cam_dict(R=np.round(R, 6).tolist()), 5]))
+    with pytest.raises(InputError) as e:
+        read_posed_cameras(p)
+    assert "entry 1 is 5" in str(e.value) and e.value.field == "cameras[1]" and "cams.json" in str(e.value)
+    p.write_text(json.dumps([_cam_dict(R=np.round(R, 6).tolist())]))  # 6 decimals: RᵀR − I ≈ 1e-6
+    assert np.allclose(read_camera_file(p).R, R, atol=1e-6)

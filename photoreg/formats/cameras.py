@@ -417,8 +417,12 @@ def read_camera_entries(path, image_size=None) -> list[tuple[set[str], dict | Ca
         entries = [data["camera"] if isinstance(data.get("camera"), dict) else data]
     else:
         entries = data
-    if not isinstance(entries, list) or not entries or not all(isinstance(e, dict) for e in entries):
+    if not isinstance(entries, list) or not entries:
         raise InputError("expected a camera object, a list of them or a 'cameras' list", path=path, field="cameras")
+    for i, e in enumerate(entries):
+        if not isinstance(e, dict):
+            raise InputError(f"entry {i} is {e!r}"[:200] + "; expected a camera object (width, height, fx, fy, cx, "
+                             "cy, dist, R, t)", path=path, field=f"cameras[{i}]")
 
     def names(e):
         out = {str(e.get("name", ""))}
