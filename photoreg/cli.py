@@ -7,6 +7,7 @@ traceback (``--debug`` shows it); bad input exits with status 2.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import sys
@@ -25,6 +26,38 @@ COMMANDS: dict[str, tuple] = {}
 def register(name: str, help: str, add_arguments, run) -> None:
     """Add a subcommand: ``add_arguments(parser)`` declares its options, ``run(args)`` returns the exit code."""
     COMMANDS[name] = (help, add_arguments, run)
+
+
+def number(kind=float, *, ge=None, gt=None, le=None, lt=None):
+    """An argparse ``type``: a finite number of ``kind`` in the range; NaN, infinities and values out of range
+    are refused with the flag's name (exit 2, as other bad input)."""
+    from .config import out_of_range
+
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            v = None
+        want = out_of_range(v, ge=ge, gt=gt, le=le, lt=lt, integer=kind is int)
+        if want:
+            raise argparse.ArgumentTypeError(f"must be {want}, got {text!r}")
+        return v
+
+    parse.__name__ = kind.__name__
+    return parse
+
+
+@contextlib.contextmanager
+def flag_errors(flags: dict):
+    """Options built from command-line flags: an error of one of their fields (``{"pmvs.poisson_depth":
+    "--depth"}``) names the flag instead."""
+    try:
+        yield
+    except InputError as e:
+        flag = flags.get(e.field)
+        if flag is None or e.path is not None:
+            raise
+        raise InputError(e.message, field=flag) from None
 
 
 def _print(msg: str = "") -> None:

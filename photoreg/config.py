@@ -26,7 +26,7 @@ from pathlib import Path
 
 from .errors import ConfigError, InputError
 
-__all__ = ["bounded", "check_bounds", "check_tables", "from_dict", "load_toml", "to_dict"]
+__all__ = ["bounded", "check_bounds", "check_tables", "from_dict", "load_toml", "out_of_range", "to_dict"]
 
 
 def load_toml(path) -> dict:
@@ -69,24 +69,28 @@ def _range_text(ge, gt, le, lt) -> str:
     return " and ".join(x for x in (lo, hi) if x)
 
 
+def out_of_range(v, *, ge=None, gt=None, le=None, lt=None, integer: bool = False) -> str | None:
+    """None when ``v`` is a finite number (an integer if ``integer``) in the range, else what it must be
+    ("an integer ≥ 1"); a boolean is not a number."""
+    ok = isinstance(v, int) if integer else isinstance(v, (int, float))
+    ok = ok and not isinstance(v, bool) and math.isfinite(v)
+    ok = ok and (ge is None or v >= ge) and (gt is None or v > gt) and (le is None or v <= le) and (
+        lt is None or v < lt)
+    return None if ok else f"{'an integer' if integer else 'a number'} {_range_text(ge, gt, le, lt)}".rstrip()
+
+
 def check_bounds(obj, prefix: str = "") -> None:
     """Every :func:`bounded` field of dataclass instance ``obj`` is a finite number in its range, else
     :class:`ConfigError` naming ``prefix.field``."""
     for f in dataclasses.fields(obj):
         b = f.metadata.get("bounds")
-        if b is None:
-            continue
         v = getattr(obj, f.name)
-        if v is None:
+        if b is None or v is None:
             continue
-        where = (prefix + "." if prefix else "") + f.name
         ge, gt, le, lt = b
-        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-        ok = ok and (ge is None or v >= ge) and (gt is None or v > gt) and (le is None or v <= le) and (
-            lt is None or v < lt)
-        if not ok:
-            kind = "an integer" if f.type in (int, "int") else "a number"
-            raise ConfigError(f"must be {kind} {_range_text(*b)}, got {v!r}", field=where)
+        want = out_of_range(v, ge=ge, gt=gt, le=le, lt=lt, integer=f.type in (int, "int"))
+        if want:
+            raise ConfigError(f"must be {want}, got {v!r}", field=(prefix + "." if prefix else "") + f.name)
 
 
 def _check_type(value, tp, where: str, source):

@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from .camera import Camera
+from .config import bounded, check_bounds
 from .errors import InputError, ReconstructionError
 from .formats.pmvs import OrientedPoints, PatchSet, PmvsFolder, read_pmvs_folder
 from .jsonio import json_default, strict_json
@@ -75,11 +76,13 @@ class PmvsConfig:
 
     option: str | None = None  # which models/<option>.* to use (default: the first with models)
     mesher: str = "poisson"  # "poisson" | "alpha" | "ball"
-    poisson_depth: int = 8
-    density_quantile: float = 0.05  # Poisson: drop vertices of density below this quantile
-    trim_spacing: float = 4.0  # Poisson: drop vertices farther than this many point spacings from any point
-    alpha_spacing: float = 4.0  # alpha shape: alpha = this many median point spacings (or ``alpha``)
-    alpha: float | None = None
+    #: Poisson octree depth (Open3D aborts the process below 2; beyond ~14 it runs for hours)
+    poisson_depth: int = bounded(8, ge=2, le=14)
+    density_quantile: float = bounded(0.05, ge=0, lt=1)  # Poisson: drop vertices of density below this quantile
+    #: Poisson: drop vertices farther than this many point spacings from any point
+    trim_spacing: float = bounded(4.0, gt=0)
+    alpha_spacing: float = bounded(4.0, gt=0)  # alpha shape: alpha = this many median point spacings (or ``alpha``)
+    alpha: float | None = bounded(None, gt=0)
     ball_spacing: tuple = (1.5, 3.0, 6.0)  # ball pivoting radii in median point spacings (or ``ball_radii``)
     ball_radii: tuple | None = None
     bbox: tuple | None = None  # ((xmin, ymin, zmin), (xmax, ymax, zmax)): crop points and mesh
@@ -88,16 +91,22 @@ class PmvsConfig:
     candidates: str = "both"  # "patch" | "raycast" | "both" (patch ∩ ray-cast, falling back to patch, then ray-cast)
     face_rule: str = "vote"  # "vote" (most vertices: 3, else 2, else 1) | "union" | "intersection"
     possibly_visible: bool = False  # also count the patches' possibly-visible images
-    neighbours: int = 4  # vertices not on a PMVS point take the union of this many nearest points' patches
-    neighbour_spacing: float = 3.0  # ... within this many point spacings
-    match_tolerance: float = 1e-5  # patch ↔ point association: tolerance relative to the bounding-box diagonal
+    #: vertices not on a PMVS point take the union of this many nearest points' patches
+    neighbours: int = bounded(4, ge=0)
+    neighbour_spacing: float = bounded(3.0, gt=0)  # ... within this many point spacings
+    #: patch ↔ point association: tolerance relative to the bounding-box diagonal
+    match_tolerance: float = bounded(1e-5, gt=0)
     study: bool = False  # run the six presets (+ the configured method) with a held-out view
     study_runs: tuple | None = None  # names of the presets to run (default: all of STUDY_PRESETS)
     holdout: int | None = None  # index of the held-out view (default for the study: the last)
-    object_threshold: int = 20  # grey level above which a held-out photo pixel belongs to the object
+    #: grey level above which a held-out photo pixel belongs to the object
+    object_threshold: int = bounded(20, ge=0, le=255)
     views: tuple | None = None  # indices of the cameras to use (default: all)
-    seed: int = 0
+    seed: int = bounded(0, ge=0)
     texture: object = None  # photoreg.texture.TextureConfig (default: the backend's defaults)
+
+    def __post_init__(self):
+        check_bounds(self, "pmvs")
 
 
 @dataclass

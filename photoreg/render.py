@@ -818,6 +818,19 @@ def _finish(rs: RenderScan, vals: np.ndarray, kind: str, jbuf: np.ndarray, depth
     return image, dep, index, vmask, rad2
 
 
+#: the largest image rendered, in pixels (a render's buffers take a few tens of bytes a pixel: ~10 GB here)
+MAX_RENDER_PIXELS = 250_000_000
+
+
+def check_render_size(width: int, height: int, *, path=None, field: str = "width/height") -> None:
+    """A render of ``width`` × ``height`` pixels is possible: positive, at most :data:`MAX_RENDER_PIXELS`."""
+    if width <= 0 or height <= 0:
+        raise InputError(f"image size must be positive, got {width}×{height}", path=path, field=field)
+    if width * height > MAX_RENDER_PIXELS:
+        raise InputError(f"a {width}×{height} render is {width * height / 1e6:.4g} megapixels; at most "
+                         f"{MAX_RENDER_PIXELS / 1e6:.0f} are rendered: give a smaller size", path=path, field=field)
+
+
 # ============================================================================ pinhole
 def _check_camera(camera):
     if not isinstance(camera, Camera):
@@ -825,6 +838,7 @@ def _check_camera(camera):
     for k in ("R", "t", "dist"):
         if not np.isfinite(getattr(camera, k)).all():
             raise InputError(f"camera {camera.name!r} has non-finite values in {k}", field=k)
+    check_render_size(camera.width, camera.height)
 
 
 def _normalized_bounds(camera: Camera, margin: float = 2.0):
@@ -1262,8 +1276,7 @@ def render_panorama(scan, *, station=None, width: int | None = None, height: int
         width = _panorama_width(rs, rng, P[:, 2])
     width = int(width)
     height = int(height if height is not None else max(1, width // 2))
-    if width <= 0 or height <= 0:
-        raise InputError(f"panorama size must be positive, got {width}×{height}", field="width/height")
+    check_render_size(width, height)
     ok = rng > np.float32(1e-6)
     sel = np.flatnonzero(ok)
     x, y, zz, rr = P[sel, 0], P[sel, 1], P[sel, 2], rng[sel]

@@ -50,6 +50,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .camera import Camera, rotation_from_rvec
+from .config import bounded, check_bounds
 from .errors import InputError, RegistrationError
 
 log = logging.getLogger(__name__)
@@ -1137,7 +1138,7 @@ class LocateConfig:
     #: edge of the scan's coverage (their templates straddle two surfaces: the render's silhouettes are only as
     #: good as its splats, and the surfaces' parallax moves with the pose); None: half the guided template; 0: off
     edge_clearance_px: float | None = None
-    max_rounds: int = 8
+    max_rounds: int = bounded(8, ge=1)  # render → match → resect rounds at most
     stop_motion_px: float = 0.05  # stop when the last pose change moves the inliers' projections less than this
     attribute: str = "intensity"
     normalize: str | None = "percentile"
@@ -1152,6 +1153,7 @@ class LocateConfig:
     search_max_seconds: float | None = None  # stop trying candidates after this long (None: try them all)
 
     def __post_init__(self):
+        check_bounds(self)
         if isinstance(self.resection, dict):
             self.resection = ResectionConfig(**self.resection)
 

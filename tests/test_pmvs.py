@@ -371,3 +371,19 @@ def test_folder_without_patch_textures(pmvs, tmp_path):
     assert (labels >= 0).mean() > 0.8
     paths = write_pmvs_outputs(res, tmp_path / "papp")
     _check_exports(paths["obj"], paths["glb"], res.mesh.n_faces)
+
+
+def test_poisson_depth_is_bounded_and_the_flag_named(tmp_path, capsys):
+    """--depth 0 aborted the process in Open3D (rc 134, "terminate called"); --depth 30 ran until killed."""
+    from photoreg.cli import main
+    from photoreg.errors import ConfigError
+    from photoreg.pmvs import PmvsConfig
+
+    for bad in (0, 1, 15, 30):
+        with pytest.raises(ConfigError, match=r"\[pmvs.poisson_depth\] must be an integer ≥ 2 and ≤ 14"):
+            PmvsConfig(poisson_depth=bad)
+    assert PmvsConfig(poisson_depth=12).poisson_depth == 12
+    out = tmp_path / "out"
+    assert main(["pmvs", str(tmp_path / "absent"), "--out", str(out), "--depth", "0"]) == 2
+    assert "[--depth] must be an integer ≥ 2 and ≤ 14, got 0" in capsys.readouterr().err
+    assert not out.exists()

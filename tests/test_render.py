@@ -607,3 +607,32 @@ def test_shown_points_are_unbiased_at_4_px_per_point(grotto):
                     continue
                 m = d[q].mean(axis=0)
                 assert np.abs(m).max() < 0.1, (cam.name, qx, qy, m)
+
+
+def test_render_and_pick_refuse_bad_numbers_before_any_work(tmp_path, capsys):
+    """A 10⁷×10⁷ camera or a 10⁷-wide panorama were numpy memory-error tracebacks; ``--scale nan`` and
+    ``pick --radius -3`` were accepted. Refused, naming the file / flag, nothing written."""
+    from photoreg.cli import main
+    from photoreg.render import MAX_RENDER_PIXELS, check_render_size
+
+    cam = _plate_camera(w=320, h=240, f=350).to_dict()
+    cam.update(width=10_000_000, height=10_000_000)
+    (tmp_path / "huge.json").write_text(json.dumps(cam))
+    out = tmp_path / "out"
+    scan = tmp_path / "absent.ply"  # the small inputs are checked first: the scan is never read
+    assert main(["render", str(scan), "--camera", str(tmp_path / "huge.json"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "huge.json: [width/height] a 10000000×10000000 render" in err and "at most 250" in err, err
+    assert main(["render", str(scan), "--panorama", "--width", "10000000", "--out", str(out)]) == 2
+    assert "[--width/--height] a 10000000×5000000 render" in capsys.readouterr().err
+    for argv in (["render", str(scan), "--camera", str(tmp_path / "huge.json"), "--scale", "nan", "--out", str(out)],
+                 ["pick", str(tmp_path / "r.json"), "10,10", "--radius", "-3"]):
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        assert e.value.code == 2
+        err = capsys.readouterr().err
+        assert "must be a number > 0, got 'nan'" in err or "argument --radius: must be a number ≥ 0" in err, err
+    assert not out.exists()
+    with pytest.raises(InputError, match="megapixels"):
+        check_render_size(MAX_RENDER_PIXELS + 1, 1)
+    check_render_size(20000, 10000)

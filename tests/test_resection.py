@@ -592,3 +592,17 @@ def test_refinement_that_drives_the_focal_through_zero_is_a_registration_error()
     uv = 610.0 * X[:, :2] / X[:, 2:] + [400, 300]  # a real camera still refines
     c, _ = refine_camera(Camera(800, 600, 600, 600, 400, 300), uv, X, refine_focal=True, refine_pp=True)
     assert abs(c.fx - 610.0) < 1e-3
+
+
+def test_locate_rounds_below_one_is_refused_before_any_work(tmp_path, capsys):
+    """``locate --rounds 0`` ran no round and failed with AttributeError ('NoneType' has no 'camera')."""
+    from photoreg.cli import main
+    from photoreg.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"\[max_rounds\] must be an integer ≥ 1"):
+        LocateConfig(max_rounds=0)
+    out = tmp_path / "out"
+    rc = main(["locate", str(tmp_path / "absent.png"), "--scan", str(tmp_path / "absent.ply"), "--search",
+               "--rounds", "0", "--out", str(out)])
+    assert rc == 2 and "[--rounds] must be an integer ≥ 1, got 0" in capsys.readouterr().err
+    assert not out.exists()

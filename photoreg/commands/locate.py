@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cli import register
+from ..cli import flag_errors, register
 from ..errors import InputError
 from ..jsonio import strict_json
 
@@ -75,6 +75,10 @@ def run(args) -> int:
         read_control_points,
     )
 
+    with flag_errors({"threshold_px": "--threshold", "max_rounds": "--rounds"}):  # before the large reads
+        rcfg = ResectionConfig(threshold_px=args.threshold, refine_focal=not args.fix_intrinsics,
+                               refine_dist=() if args.fix_intrinsics else ("k1", "k2"), refine_pp=args.refine_pp)
+        cfg = LocateConfig(resection=rcfg, max_rounds=args.rounds)
     photo = read_image(args.image, "photo", cv2.IMREAD_COLOR)
     scan = load_scan(args.scan)
     mesh = None
@@ -90,9 +94,6 @@ def run(args) -> int:
         uv, xyz, labels = read_control_points(args.control_points, labels=True)
         check_control_points(uv, labels, size, path=args.control_points, image_name=args.image.name)
         cps = (uv, xyz)
-    rcfg = ResectionConfig(threshold_px=args.threshold, refine_focal=not args.fix_intrinsics,
-                           refine_dist=() if args.fix_intrinsics else ("k1", "k2"), refine_pp=args.refine_pp)
-    cfg = LocateConfig(resection=rcfg, max_rounds=args.rounds)
     from ..errors import RegistrationError
 
     try:

@@ -14,7 +14,7 @@ import json
 import logging
 from pathlib import Path
 
-from ..cli import register
+from ..cli import flag_errors, register
 from ..errors import InputError
 from ..formats import read_image
 from ..formats.cameras import atomic_write
@@ -66,13 +66,8 @@ def run(args) -> int:
                               ("ransac_threshold", args.threshold)) if v is not None}
     if args.no_ncc:
         over["ncc"] = False
-    try:
+    with flag_errors({"match.levels": "--levels", "match.ransac_threshold": "--threshold"}):
         cfg = cfg.replace(**over)
-    except InputError as e:  # a command-line value (NaN, out of range): name its flag
-        flag = {"match.levels": "--levels", "match.ransac_threshold": "--threshold"}.get(e.field)
-        if flag is None:
-            raise
-        raise InputError(e.message, field=flag) from None
     for mask, img, which in ((mask_a, img_a, "A"), (mask_b, img_b, "B")):
         if mask is not None and mask.shape[:2] != img.shape[:2]:
             raise InputError(f"mask {which} is {mask.shape[1]}×{mask.shape[0]}, image {which} is "

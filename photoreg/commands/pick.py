@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cli import register
+from ..cli import number, register
 from ..errors import InputError
 
 log = logging.getLogger(__name__)
@@ -28,7 +28,7 @@ def add_arguments(p) -> None:
     p.add_argument("render", type=Path, help="the .json that photoreg render wrote (STEM.json)")
     p.add_argument("pixels", nargs="+", help="render pixels U,V (OpenCV convention: (0,0) is the top-left pixel)")
     p.add_argument("--scan", type=Path, help="the scan file (default: the one the render names)")
-    p.add_argument("--radius", type=float, default=2.0, help="search radius (px) around an empty pixel")
+    p.add_argument("--radius", type=number(float, ge=0), default=2.0, help="search radius (px) around an empty pixel")
     p.add_argument("--out", type=Path, help="write the rows to this CSV (default: print them)")
 
 

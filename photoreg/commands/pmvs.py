@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cli import register
+from ..cli import flag_errors, register
 
 log = logging.getLogger(__name__)
 
@@ -51,12 +51,14 @@ def run(args) -> int:
     from ..progress import bar
     from ..texture import TextureConfig
 
-    tc = TextureConfig(level=not args.no_blend, blend=not args.no_blend, texel_scale=args.texel_scale,
-                       max_page=args.max_page, seed=args.seed)
     bbox = None if args.bbox is None else (tuple(args.bbox[:3]), tuple(args.bbox[3:]))
-    cfg = PmvsConfig(option=args.option, mesher=args.mesher, poisson_depth=args.depth, bbox=bbox, method=args.method,
-                     weights=tuple(args.weights), candidates=args.candidates, study=args.study,
-                     holdout=args.holdout, seed=args.seed, texture=tc)
+    with flag_errors({"texel_scale": "--texel-scale", "max_page": "--max-page", "seed": "--seed",
+                      "pmvs.poisson_depth": "--depth", "pmvs.seed": "--seed"}):
+        tc = TextureConfig(level=not args.no_blend, blend=not args.no_blend, texel_scale=args.texel_scale,
+                           max_page=args.max_page, seed=args.seed)
+        cfg = PmvsConfig(option=args.option, mesher=args.mesher, poisson_depth=args.depth, bbox=bbox,
+                         method=args.method, weights=tuple(args.weights), candidates=args.candidates,
+                         study=args.study, holdout=args.holdout, seed=args.seed, texture=tc)
     mesh = _read_any_mesh(args.mesh) if args.mesh is not None else None
     res = texture_pmvs(args.pmvs_dir, cfg, mesh=mesh, progress=bar("pmvs"))
     paths = write_pmvs_outputs(res, args.out)

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cli import register
+from ..cli import number, register
 from ..errors import InputError
 from ..jsonio import strict_json
 
@@ -40,12 +40,13 @@ def add_arguments(p) -> None:
     p.add_argument("--stem", help="output file stem (default: camera name, 'panorama' or 'grid')")
     p.add_argument("--attribute", default="intensity", choices=("intensity", "rgb"))
     p.add_argument("--normalize", default="percentile", choices=("percentile", "rank", "clahe", "minmax", "none"))
-    p.add_argument("--scale", type=float, default=1.0, help="render at this fraction of the camera's size")
-    p.add_argument("--width", type=int,
+    p.add_argument("--scale", type=number(float, gt=0), default=1.0,
+                   help="render at this fraction of the camera's size")
+    p.add_argument("--width", type=number(int, ge=1),
                    help="panorama width (default: the scan's angular resolution over 360°, 256–8192)")
-    p.add_argument("--height", type=int, help="panorama height (default width/2)")
+    p.add_argument("--height", type=number(int, ge=1), help="panorama height (default width/2)")
     p.add_argument("--no-splat", action="store_true", help="one pixel per point")
-    p.add_argument("--splat-scale", type=float, default=1.0, help="footprint size factor")
+    p.add_argument("--splat-scale", type=number(float, gt=0), default=1.0, help="footprint size factor")
     p.add_argument("--no-fill", action="store_true", help="do not fill small holes")
     p.add_argument("--photo", type=Path, help="photo to overlay the render's depth edges on")
 
@@ -109,7 +110,7 @@ def run(args) -> int:
     from ..formats import read_image
     from ..mesh import read_mesh
     from ..progress import bar
-    from ..render import render_grid, render_panorama, render_pinhole
+    from ..render import check_render_size, render_grid, render_panorama, render_pinhole
 
     if not (args.camera or args.panorama or args.grid):
         raise InputError("choose what to render: --camera CAM.json, --panorama or --grid", field="camera")
@@ -119,10 +120,12 @@ def run(args) -> int:
     camera = None
     if not (args.grid or args.panorama):
         camera = load_camera(args.camera, args.name)
+        check_render_size(camera.width, camera.height, path=args.camera, field="width/height")
         if args.scale != 1.0:
-            if not args.scale > 0:
-                raise InputError(f"--scale must be positive, got {args.scale}", field="scale")
             camera = camera.scaled(args.scale)
+            check_render_size(camera.width, camera.height, field="--scale")
+    elif args.panorama and args.width is not None:
+        check_render_size(args.width, args.height or max(1, args.width // 2), field="--width/--height")
     photo = None if args.photo is None else read_image(args.photo, "photo", cv2.IMREAD_COLOR)
     scan = _load_scan(args.scan)
     log.info("%s: %d points", args.scan, len(scan))

@@ -25,7 +25,7 @@ import re
 import time
 from pathlib import Path
 
-from ..cli import register
+from ..cli import flag_errors, register
 from ..errors import InputError
 from ..jsonio import strict_json
 from ..outputs import output_set
@@ -123,10 +123,8 @@ def run(args) -> int:
         over["adjust"] = True
     if args.uv_edits:
         over["uv_edits"] = read_uv_edits(args.uv_edits)
-    try:
+    with flag_errors({"selection": "--selection", "texel_scale": "--texel-scale", "max_page": "--max-page"}):
         cfg = dataclasses.replace(cfg, **over)
-    except InputError as e:  # a command-line value: name its flag
-        raise InputError(e.message, field="--" + (e.field or "").replace("_", "-")) from None
     if not img_d.is_dir():
         raise InputError("image folder not found", path=img_d)
     mesh = read_mesh(mesh_p)
