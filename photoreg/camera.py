@@ -448,10 +448,10 @@ class Camera:
         if not isinstance(d.get("name", ""), str):
             raise InputError(f"expected the camera's name as a string, got {d['name']!r}"[:200], path=source,
                              field="name")
-        label = f"camera {d['name']!r}: " if d.get("name") else ""
+        label = f" (camera {d['name']!r})" if d.get("name") else ""
         for k, what in _DICT_FIELDS.items():
             if k in d and not (_number(d[k]) if k in _SCALARS else _numbers(d[k])):
-                raise InputError(f"{label}expected {what}, got {d[k]!r}"[:240], path=source, field=k)
+                raise InputError(f"expected {what}, got {d[k]!r}"[:200] + label, path=source, field=k)
         try:
             cam = cls(d["width"], d["height"], d["fx"], d["fy"], d["cx"], d["cy"],
                       d.get("dist", np.zeros(5)), d.get("R", np.eye(3)), d.get("t", np.zeros(3)),
@@ -462,18 +462,18 @@ class Camera:
         except InputError as e:
             if e.path is not None or source is None:
                 raise
-            raise InputError(label + e.message, path=source, field=e.field) from None
+            raise InputError(e.message + label, path=source, field=e.field) from None
         except (TypeError, ValueError) as e:
             raise InputError(f"camera entry is malformed: {e}", path=source) from None
         for k in ("dist", "R", "t"):
             if not np.isfinite(getattr(cam, k)).all():
-                raise InputError(f"{label}{k} has non-finite values: {getattr(cam, k).tolist()}", path=source,
+                raise InputError(f"{k} has non-finite values: {getattr(cam, k).tolist()}{label}", path=source,
                                  field=k)
         err = float(np.abs(cam.R.T @ cam.R - np.eye(3)).max())
         det = float(np.linalg.det(cam.R))
         if not (err <= 1e-5 and abs(det - 1.0) <= 1e-5):
-            raise InputError(f"{label}R is not a rotation (RᵀR ≠ I or det ≠ +1): max |RᵀR − I| = {err:.3g}, "
-                             f"det = {det:.6g}", path=source, field="R")
+            raise InputError(f"R is not a rotation (RᵀR ≠ I or det ≠ +1): max |RᵀR − I| = {err:.3g}, "
+                             f"det = {det:.6g}{label}", path=source, field="R")
         return cam
 
 
