@@ -157,6 +157,40 @@ def test_truncated_images_are_refused_and_real_ones_are_not(tmp_path, shared_dat
     assert not flagged, flagged[:5]
 
 
+def test_empty_image_files_are_refused_by_the_one_reader(tmp_path, shared_data):
+    """A 0-byte image was an OpenCV assertion traceback (``!buf.empty()`` in imdecode) in every command; now the
+    one reader refuses it naming the file, commands exit 2 leaving no output, and ``register`` skips it as it
+    skips an undecodable photo."""
+    import cv2
+    import numpy as np
+
+    from photoreg.errors import InputError
+    from photoreg.formats import read_image
+
+    empty = tmp_path / "empty.png"
+    empty.write_bytes(b"")
+    with pytest.raises(InputError, match="empty") as e:
+        read_image(empty, "photo")
+    assert e.value.path == str(empty) and "empty.png" in str(e.value)
+    good = tmp_path / "good.png"
+    cv2.imwrite(str(good), np.zeros((32, 32, 3), np.uint8))
+    r = _cli("match", str(empty), str(good), "--out", str(tmp_path / "m"))
+    assert r.returncode == 2 and "empty.png" in r.stderr and "file is empty" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "m").exists()
+    proj = tmp_path / "p"
+    (proj / "photos").mkdir(parents=True)
+    (proj / "scan").mkdir()
+    import shutil
+
+    shutil.copy(shared_data / "scans" / "ptx" / "no-color.ptx", proj / "scan")
+    (proj / "photos" / "IMG_0001.jpg").write_bytes(b"")
+    (proj / "photos" / "IMG_0002.jpg").write_bytes(b"not an image")
+    r = _cli("register", str(proj))
+    assert r.returncode == 2 and "none of the photos can be read" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert "skipping IMG_0001.jpg: unreadable image file: photo: the file is empty" in r.stdout, r.stdout
+    assert "skipping IMG_0002.jpg: unreadable image file" in r.stdout, r.stdout
+
+
 def test_cli_info_reads_camera_folders_and_glb(tmp_path):
     import numpy as np
 

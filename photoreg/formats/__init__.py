@@ -55,7 +55,10 @@ def _jpeg_truncated(data: bytes) -> bool:
 
 
 def image_problem(data: bytes) -> str | None:
-    """What is wrong with an image file's bytes that decoders only warn about (None: nothing seen)."""
+    """What is wrong with an image file's bytes that decoders only warn about or fail on without a message
+    (None: nothing seen)."""
+    if not data:
+        return "the file is empty (0 bytes; was the copy cut off?)"
     if data[:2] == b"\xff\xd8":
         return "the JPEG is truncated (its end-of-image marker is missing; was the copy cut off?)" \
             if _jpeg_truncated(data) else None
@@ -65,7 +68,7 @@ def image_problem(data: bytes) -> str | None:
 
 
 def read_image(path, what: str = "image", flags: int | None = None):
-    """An image file as OpenCV reads it (``flags`` default ``IMREAD_UNCHANGED``); a missing, truncated or
+    """An image file as OpenCV reads it (``flags`` default ``IMREAD_UNCHANGED``); a missing, empty, truncated or
     undecodable file raises :class:`InputError` naming it (checked first: OpenCV would only print a
     warning, and decodes a truncated JPEG into a grey lower part)."""
     import cv2

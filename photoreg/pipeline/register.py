@@ -147,10 +147,9 @@ def load_config(project: Project) -> RegisterConfig:
 def _read_photo(path: Path):
     import cv2
 
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise InputError("cannot decode the image (corrupt or unsupported file)", path=path)
-    return img
+    from ..formats import read_image
+
+    return read_image(path, "photo", cv2.IMREAD_COLOR)
 
 
 def _scan_for_matching(scan, cfg: RegisterConfig) -> tuple[str, str | None]:
@@ -291,28 +290,20 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
     t_all = time.perf_counter()
     skipped: dict[str, str] = {}
 
-    # photos that cannot be decoded are skipped up front
+    # photos that cannot be read (empty, truncated, undecodable) are skipped up front, checked by the one image reader
     readable = []
     for p in photos:
         import cv2
 
-        from ..formats import image_problem
+        from ..formats import read_image
 
         try:
-            data = p.read_bytes()
-        except OSError as e:
-            skipped[p.name] = f"unreadable image file: {e.strerror or e}"
+            read_image(p, "photo", cv2.IMREAD_REDUCED_GRAYSCALE_8)
+        except InputError as e:
+            skipped[p.name] = f"unreadable image file: {e.message}"
+            say(f"skipping {p.name}: {skipped[p.name]}")
             continue
-        why = image_problem(data)
-        if why is None and cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8) is None:
-            why = "unreadable image file"
-        elif why is not None:
-            why = f"unreadable image file: {why}"
-        if why is None:
-            readable.append(p)
-        else:
-            skipped[p.name] = why
-            say(f"skipping {p.name}: {why}")
+        readable.append(p)
     if not readable:
         raise InputError("none of the photos can be read", path=project.root / "photos")
     manual, manual_labels, manual_digests = _manual_control_points(project, photos, readable, say)
