@@ -123,16 +123,29 @@ _PLY_INTENSITY = ("intensity", "scalar_intensity", "reflectance", "scalar_reflec
 
 
 def read_mesh(path) -> Mesh:
-    """Read a PLY or OBJ triangle mesh (polygons are fan-triangulated)."""
+    """Read a PLY or OBJ triangle mesh (polygons are fan-triangulated). Vertices with non-finite coordinates
+    (NaN / inf) are an :class:`InputError` naming the file and the coordinate: a mesh's faces reference them, and
+    one such vertex leaves every face unseen by ray casting and texturing."""
     path = Path(path)
     if not path.is_file():
         raise InputError("mesh file not found", path=path)
     suf = path.suffix.lower()
     if suf == ".ply":
-        return _read_ply(path)
-    if suf == ".obj":
-        return _read_obj(path)
-    raise InputError(f"unsupported mesh format {suf!r}; expected .ply or .obj", path=path)
+        mesh = _read_ply(path)
+    elif suf == ".obj":
+        mesh = _read_obj(path)
+    else:
+        raise InputError(f"unsupported mesh format {suf!r}; expected .ply or .obj", path=path)
+    bad = ~np.isfinite(mesh.vertices)
+    if bad.any():
+        rows = np.flatnonzero(bad.any(axis=1))
+        i, axis = int(rows[0]), "xyz"[int(np.argmax(bad[rows[0]]))]
+        n_faces = int(np.isin(mesh.faces, rows).any(axis=1).sum())
+        field = f"vertex.{axis}" if suf == ".ply" else "v"
+        raise InputError(f"{len(rows)} of {mesh.n_vertices} vertices have non-finite coordinates (first: vertex {i} "
+                         f"= {mesh.vertices[i].tolist()}), used by {n_faces} face(s); expected finite x, y, z",
+                         path=path, field=field)
+    return mesh
 
 
 def write_mesh(path, mesh: Mesh, *, binary: bool = True, texture_name: str | None = None) -> None:

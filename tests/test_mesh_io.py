@@ -86,3 +86,16 @@ def test_bad_meshes_raise_input_error(tmp_path):
     other.write_text("solid x\n")
     with pytest.raises(InputError, match="unsupported"):
         read_mesh(other)
+
+
+@pytest.mark.parametrize("suffix, field", [(".ply", "vertex.y"), (".obj", "v")])
+def test_non_finite_vertices_are_refused_naming_the_file_and_field(tmp_path, suffix, field):
+    """A NaN vertex made texturing crash (IndexError in bake.face_colors: every face unseen); the reader refuses
+    it, saying how many vertices and faces are affected."""
+    v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, np.nan, 0]])
+    p = tmp_path / f"nan{suffix}"
+    write_mesh(p, Mesh(v, [[0, 1, 2], [1, 3, 2]]))
+    with pytest.raises(InputError) as e:
+        read_mesh(p)
+    assert e.value.path == str(p) and e.value.field == field, str(e.value)
+    assert "1 of 4 vertices have non-finite coordinates" in str(e.value) and "1 face(s)" in str(e.value)
