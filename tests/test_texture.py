@@ -299,6 +299,29 @@ def test_cli_texture_json_cameras(plane, tmp_path):
     assert sorted(p.name for p in blocked.iterdir()) == ["model.glb"]
 
 
+def test_no_view_sees_any_face_is_an_input_error_leaving_no_output(plane, tmp_path):
+    """A mesh whose faces all turn away from the photos (or cameras looking elsewhere) was an IndexError in
+    bake.face_colors; now an InputError naming the mesh file and what to check, and nothing is written."""
+    mesh, cams, photos = plane
+    from photoreg.cli import main
+    from photoreg.mesh import read_mesh, write_mesh
+    from photoreg.texture import texture_mesh
+
+    flipped = tmp_path / "backfacing.ply"
+    write_mesh(flipped, Mesh(mesh.vertices, mesh.faces[:, ::-1]))
+    with pytest.raises(InputError, match="no photo sees any face of the mesh.*face orientation") as e:
+        texture_mesh(read_mesh(flipped), cams[:2], photos[:2])
+    assert e.value.path == str(flipped)
+    (tmp_path / "images").mkdir()
+    for c, p in zip(cams[:2], photos[:2]):
+        cv2.imwrite(str(tmp_path / "images" / f"{c.name}.png"), p)
+    (tmp_path / "cameras.json").write_text(json.dumps([c.to_dict() for c in cams[:2]]))
+    out = tmp_path / "out"
+    assert main(["-q", "texture", "--mesh", str(flipped), "--cameras", str(tmp_path / "cameras.json"),
+                 "--images", str(tmp_path / "images"), "--out", str(out)]) == 2
+    assert not out.exists()
+
+
 # ----------------------------------------------------------------------------- synthetic grotto
 @pytest.fixture(scope="module")
 def grotto():

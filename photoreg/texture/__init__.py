@@ -145,6 +145,10 @@ def texture_mesh(mesh: Mesh, cameras, images, config: TextureConfig | None = Non
             raise InputError(f"labels must be {mesh.n_faces} view indices in [-1, {len(views)}); got shape "
                              f"{labels.shape}", field="labels")
         sel_rep = {"method": "given", "unseen_faces": int((labels < 0).sum())}
+    if not (labels >= 0).any():
+        raise InputError(f"no photo sees any face of the mesh ({mesh.n_faces} faces, {len(views)} photo(s)); check "
+                         "the face orientation (normals facing the cameras) and the cameras (poses, image sizes)",
+                         path=mesh.source or None)
     t = lap("selection", t)
 
     # texel scale: lower it until the chart rectangles fit the texel budget
