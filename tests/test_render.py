@@ -547,6 +547,24 @@ def test_cli_render(tmp_path):
     assert r.returncode == 2 and "outside the 320×240 render" in r.stderr
 
 
+def test_cli_render_write_failure_names_the_file_and_the_os_reason(tmp_path, capsys):
+    """cv2.imwrite only returns False: the error was 'cannot write image' without a reason (and a failing
+    clean-up of the temporary name was an OSError traceback)."""
+    from photoreg.cli import main
+    from photoreg.synthetic import write_scan_file
+
+    scan, _ = _two_planes(n_far=5_000)
+    write_scan_file(tmp_path / "s.ply", scan)
+    (tmp_path / "cam.json").write_text(json.dumps(_plate_camera(w=64, h=48, f=70).to_dict()))
+    out = tmp_path / "out"
+    stem = "x" * 300  # too long a file name for the file system: an OS error even as root
+    assert main(["-q", "render", str(tmp_path / "s.ply"), "--camera", str(tmp_path / "cam.json"), "--stem", stem,
+                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"{stem}.png: cannot write file: File name too long" in err and "Traceback" not in err, err
+    assert not list(out.iterdir())
+
+
 def test_compiled_zbuffer_matches_brute_force_and_is_thread_safe(grotto):
     """The compiled kernels: each pixel keeps min (z_eff, row) over the footprint samples that cover
     it (checked against a brute-force loop in numpy), and renders from several threads at once

@@ -14,15 +14,16 @@ name or its image file name). Outputs in ``DIR`` (each written to a temporary na
 
 from __future__ import annotations
 
+import io
 import json
 import logging
-import os
 from pathlib import Path
 
 import numpy as np
 
 from ..cli import number, register
 from ..errors import InputError
+from ..formats.cameras import atomic_write
 from ..jsonio import strict_json
 
 log = logging.getLogger(__name__)
@@ -64,24 +65,14 @@ def _load_scan(path: Path):
     return load_scan(path)
 
 
-def _atomic(path: Path, write) -> None:
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def _imwrite(path: Path, img) -> None:
+    """Encode by the suffix and write atomically; a failure names the file and the OS reason."""
     import cv2
 
-    def w(tmp):
-        if not cv2.imwrite(str(tmp), img):
-            raise InputError("cannot write image", path=path)
-
-    _atomic(path, w)
+    ok, buf = cv2.imencode(path.suffix, img)
+    if not ok:
+        raise InputError(f"cannot encode the image as {path.suffix}", path=path)
+    atomic_write(path, buf.tobytes())
 
 
 def depth_edge_mask(depth: np.ndarray, rel: float = 0.1) -> np.ndarray:
@@ -159,15 +150,16 @@ def run(args) -> int:
     _imwrite(out / f"{stem}.png", img)
     _imwrite(out / f"{stem}_mask.png", (r.mask * 255).astype(np.uint8))
     _imwrite(out / f"{stem}_depth.tiff", r.depth.astype(np.float32))
-    _atomic(out / f"{stem}_index.npy", lambda tmp: np.save(open(tmp, "wb"), r.index))
+    npy = io.BytesIO()
+    np.save(npy, r.index)
+    atomic_write(out / f"{stem}_index.npy", npy.getvalue())
     if vis is not None:
         _imwrite(out / f"{stem}_overlay.png", vis)
     meta = {"scan": str(Path(args.scan).resolve()), "kind": r.kind, "width": r.width, "height": r.height,
             "coverage": r.coverage, "camera": None if camera is None else camera.to_dict(),
             "station": None if r.station is None else np.asarray(r.station).tolist(),
             "stats": {k: (float(v) if isinstance(v, float | np.floating) else v) for k, v in r.stats.items()}}
-    _atomic(out / f"{stem}.json", lambda tmp: Path(tmp).write_text(json.dumps(strict_json(meta), indent=2,
-                                                                                  default=str)))
+    atomic_write(out / f"{stem}.json", json.dumps(strict_json(meta), indent=2, default=str))
     log.info("wrote %s/%s{.png,_depth.tiff,_index.npy,_mask.png,.json}: coverage %.1f %%", out, stem,
              100 * r.coverage)
     return 0

@@ -76,7 +76,10 @@ def atomic_write(path, data: str | bytes) -> Path:
                 f.write(data)
         os.replace(tmp, path)
     except OSError as e:
-        tmp.unlink(missing_ok=True)
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:  # e.g. the name is too long to exist at all
+            pass
         raise InputError(f"cannot write file: {e.strerror or e}", path=path) from None
     return path
 
