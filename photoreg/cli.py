@@ -108,7 +108,10 @@ COMMANDS["info"] = ("summarise a scan, mesh or camera file", _add_info, _run_inf
 
 # ----------------------------------------------------------------------------- demo
 def _add_demo(p):
-    p.add_argument("dir", nargs="?", type=Path, default=Path("demo"), help="output folder (default: ./demo)")
+    # dest "out": the output folder gets the same check as every command's --out (_check_out_folder)
+    p.add_argument("out", nargs="?", type=Path, default=Path("demo"), metavar="DIR",
+                   help="output folder (default: ./demo)")
+    p.set_defaults(out_arg="DIR")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--photos", type=int, default=12, help="number of photos of the grotto")
     p.add_argument("--quick", action="store_true", help="smaller photos and scan")
@@ -117,7 +120,7 @@ def _add_demo(p):
 def _run_demo(args) -> int:
     from .demo import run_demo
 
-    return run_demo(args.dir, seed=args.seed, n_photos=args.photos, quick=args.quick, echo=_print)
+    return run_demo(args.out, seed=args.seed, n_photos=args.photos, quick=args.quick, echo=_print)
 
 
 COMMANDS["demo"] = ("make the synthetic grotto and run every step on it", _add_demo, _run_demo)
@@ -157,15 +160,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _check_out_folder(args) -> None:
-    """Every ``--out`` is a folder: one that exists as a file (or lies under a file) is refused before
-    any work is done."""
+    """Every ``--out`` (and ``demo``'s DIR) is a folder: one that exists as a file (or lies under a file) is
+    refused before any work is done."""
     out = getattr(args, "out", None)
     if not isinstance(out, Path):
         return
+    flag = getattr(args, "out_arg", "--out")
     for p in (out, *out.parents):
         if p.exists():
             if not p.is_dir():
-                raise InputError("exists and is not a folder; --out names the output folder", path=p, field="--out")
+                raise InputError(f"exists and is not a folder; {flag} names the output folder", path=p, field=flag)
             break
 
 

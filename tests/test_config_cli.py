@@ -191,6 +191,33 @@ def test_empty_image_files_are_refused_by_the_one_reader(tmp_path, shared_data):
     assert "skipping IMG_0002.jpg: unreadable image file" in r.stdout, r.stdout
 
 
+def test_a_folder_given_for_a_file_and_a_file_for_a_folder_are_named_as_such(tmp_path):
+    """They said 'image A not found', 'project folder not found', 'image folder not found'; ``demo`` into a file
+    was a raw '[Errno 20] Not a directory' after the scene was made."""
+    import cv2
+    import numpy as np
+
+    good = tmp_path / "good.png"
+    cv2.imwrite(str(good), np.zeros((32, 32, 3), np.uint8))
+    a_file = tmp_path / "afile"
+    a_file.write_text("x\n")
+    r = _cli("match", str(tmp_path), str(good), "--out", str(tmp_path / "m"))
+    assert r.returncode == 2 and f"{tmp_path}: image A is a folder, not an image file" in r.stderr, r.stderr
+    assert not (tmp_path / "m").exists()
+    for cmd in ("register", "wall", "texture"):
+        r = _cli(cmd, str(a_file))
+        assert r.returncode == 2 and f"{a_file}: is a file, where the project folder was expected" in r.stderr, \
+            (cmd, r.stderr)
+    r = _cli("texture", "--mesh", str(a_file), "--cameras", str(a_file), "--images", str(good),
+             "--out", str(tmp_path / "t"))
+    assert r.returncode == 2 and f"{good}: [--images] is a file, where the image folder was expected" in r.stderr, \
+        r.stderr
+    assert not (tmp_path / "t").exists()
+    r = _cli("demo", "--quick", str(a_file / "sub"))
+    assert r.returncode == 2 and f"{a_file}: [DIR] exists and is not a folder" in r.stderr, r.stderr
+    assert "making the synthetic grotto" not in r.stdout and "Traceback" not in r.stderr
+
+
 def test_cli_info_reads_camera_folders_and_glb(tmp_path):
     import numpy as np
 

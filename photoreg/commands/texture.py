@@ -85,13 +85,12 @@ def run(args) -> int:
 
     from ..formats import read_image
     from ..mesh import read_mesh
+    from ..pipeline import require_folder
     from ..progress import bar
     from ..texture import TextureConfig, export_glb, export_obj, heldout_metrics, read_uv_edits, texture_mesh
 
     if args.project is not None:
-        proj = args.project
-        if not proj.is_dir():
-            raise InputError("project folder not found", path=proj)
+        proj = require_folder(args.project, "project folder")
         mesh_p = args.mesh or _find(proj, ["mesh.ply", "mesh.obj", "mesh/mesh.ply", "mesh/mesh.obj", "scan_mesh.ply",
                                            "scene_mesh.ply"])
         if mesh_p is None and (proj / "mesh").is_dir():
@@ -125,8 +124,7 @@ def run(args) -> int:
         over["uv_edits"] = read_uv_edits(args.uv_edits)
     with flag_errors({"selection": "--selection", "texel_scale": "--texel-scale", "max_page": "--max-page"}):
         cfg = dataclasses.replace(cfg, **over)
-    if not img_d.is_dir():
-        raise InputError("image folder not found", path=img_d)
+    require_folder(img_d, "image folder", field="--images")
     mesh = read_mesh(mesh_p)
     cams = load_cameras(cams_p, img_d)
     used, images = [], []

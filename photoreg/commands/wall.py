@@ -212,13 +212,11 @@ def run(args) -> int:
 
     from ..formats import load_scan
     from ..mesh import read_mesh
-    from ..pipeline import Project
+    from ..pipeline import Project, require_folder
     from ..planar.wall import process_wall, read_control_points
     from ..progress import bar
 
-    proj = Project(args.project)
-    if not proj.root.is_dir():
-        raise InputError("project folder not found", path=proj.root)
+    proj = Project(require_folder(args.project, "project folder"))
     cfg = _load_config(proj.root)
     changes = {}
     if args.plane_points:

@@ -75,6 +75,8 @@ def read_image(path, what: str = "image", flags: int | None = None):
     import numpy as np
 
     path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{what} is a folder, not an image file", path=path)
     if not path.is_file():
         raise InputError(f"{what} not found", path=path)
     try:

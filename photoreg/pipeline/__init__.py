@@ -37,6 +37,17 @@ from ..jsonio import strict_json
 log = logging.getLogger(__name__)
 
 PHOTO_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp"}
+
+
+def require_folder(path, what: str, field: str | None = None) -> Path:
+    """``path`` as a Path when it is an existing folder; else an :class:`InputError` that says whether it is
+    missing or a file (``what``: e.g. "project folder", "image folder")."""
+    path = Path(path)
+    if path.is_dir():
+        return path
+    if path.exists():
+        raise InputError(f"is a file, where the {what} was expected", path=path, field=field)
+    raise InputError(f"{what} not found", path=path, field=field)
 SCAN_SUFFIXES = {".e57", ".ptx", ".las", ".laz", ".ply", ".pts", ".xyz"}
 MESH_SUFFIXES = {".ply", ".obj"}
 

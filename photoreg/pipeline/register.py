@@ -41,7 +41,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import InputError, PhotoregError, RegistrationError
-from . import Project, fingerprint, run_step, write_json_atomic
+from . import Project, fingerprint, require_folder, run_step, write_json_atomic
 from .model_io import load_model, save_model
 
 log = logging.getLogger(__name__)
@@ -264,9 +264,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
     from ..formats import load_scan
     from ..mesh import read_mesh
 
-    project = Project(root)
-    if not project.root.is_dir():
-        raise InputError("project folder not found", path=project.root)
+    project = Project(require_folder(root, "project folder"))
     cfg = config or load_config(project)
     say = echo or (lambda m: log.info("%s", m))
     photos = project.photos()
