@@ -565,6 +565,23 @@ def test_cli_render_write_failure_names_the_file_and_the_os_reason(tmp_path, cap
     assert not list(out.iterdir())
 
 
+def test_cli_render_stem_is_the_camera_names_stem(tmp_path):
+    """A camera named after its photo ('views/photo.png') gave photo.png.png, photo.png_depth.tiff, ... (and
+    wrote into a views/ sub-folder)."""
+    from photoreg.cli import main
+    from photoreg.synthetic import write_scan_file
+
+    scan, _ = _two_planes(n_far=5_000)
+    write_scan_file(tmp_path / "s.ply", scan)
+    (tmp_path / "cam.json").write_text(json.dumps(_plate_camera(w=64, h=48, f=70).copy(name="views/photo.png")
+                                                  .to_dict()))
+    out = tmp_path / "out"
+    assert main(["-q", "render", str(tmp_path / "s.ply"), "--camera", str(tmp_path / "cam.json"),
+                 "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["photo.json", "photo.png", "photo_depth.tiff",
+                                                    "photo_index.npy", "photo_mask.png"]
+
+
 def test_compiled_zbuffer_matches_brute_force_and_is_thread_safe(grotto):
     """The compiled kernels: each pixel keeps min (z_eff, row) over the footprint samples that cover
     it (checked against a brute-force loop in numpy), and renders from several threads at once

@@ -38,7 +38,8 @@ def add_arguments(p) -> None:
     p.add_argument("--name", help="camera to render when the JSON holds several (name or image file name)")
     p.add_argument("--mesh", type=Path, help="the scan's mesh (PLY/OBJ): decides visibility, fills the surface")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--stem", help="output file stem (default: camera name, 'panorama' or 'grid')")
+    p.add_argument("--stem", help="output file stem (default: the camera name without its folder and image suffix, "
+                   "'panorama' or 'grid')")
     p.add_argument("--attribute", default="intensity", choices=("intensity", "rgb"))
     p.add_argument("--normalize", default="percentile", choices=("percentile", "rank", "clahe", "minmax", "none"))
     p.add_argument("--scale", type=number(float, gt=0), default=1.0,
@@ -63,6 +64,14 @@ def _load_scan(path: Path):
     from ..formats import load_scan  # every scan format, KITTI .bin included
 
     return load_scan(path)
+
+
+def _name_stem(name: str | None) -> str:
+    """A camera name as an output stem: its last path part, less an image suffix (photo.png → photo)."""
+    from ..pipeline import PHOTO_SUFFIXES
+
+    p = Path(name or "")
+    return p.stem if p.suffix.lower() in PHOTO_SUFFIXES else p.name
 
 
 def _imwrite(path: Path, img) -> None:
@@ -133,7 +142,7 @@ def run(args) -> int:
         r = render_pinhole(scan, camera, attribute=args.attribute, normalize=normalize, splat=not args.no_splat,
                            splat_scale=args.splat_scale, mesh=mesh, fill_holes=not args.no_fill,
                            progress=bar("render"))
-        stem = args.stem or camera.name or "render"
+        stem = args.stem or _name_stem(camera.name) or "render"
     img = r.image_u8
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
