@@ -582,6 +582,40 @@ def test_cli_render_stem_is_the_camera_names_stem(tmp_path):
                                                     "photo_index.npy", "photo_mask.png"]
 
 
+def test_cli_pick_refuses_a_damaged_index_map_and_non_finite_points(tmp_path, capsys):
+    """A corrupt STEM_index.npy was a numpy ValueError traceback (pickled data); a scan whose picked point is
+    NaN printed 'u,v,nan,...' as a control point with exit 0."""
+    from photoreg.cli import main
+    from photoreg.formats import load_scan
+    from photoreg.synthetic import write_scan_file
+
+    scan, _ = _two_planes(n_far=5_000)
+    write_scan_file(tmp_path / "s.ply", scan)
+    (tmp_path / "cam.json").write_text(json.dumps(_plate_camera(w=64, h=48, f=70).copy(name="v").to_dict()))
+    assert main(["-q", "render", str(tmp_path / "s.ply"), "--camera", str(tmp_path / "cam.json"),
+                 "--out", str(tmp_path / "r")]) == 0
+    index = np.load(tmp_path / "r" / "v_index.npy")
+    j = int(index[24, 32])
+    assert j >= 0
+    nan = load_scan(tmp_path / "s.ply")
+    nan.xyz[j, 0] = np.nan
+    write_scan_file(tmp_path / "nan.ply", nan)
+    capsys.readouterr()
+    out_csv = tmp_path / "cp.csv"
+    assert main(["-q", "pick", str(tmp_path / "r" / "v.json"), "32,24", "--scan", str(tmp_path / "nan.ply"),
+                 "--out", str(out_csv)]) == 2
+    err = capsys.readouterr().err
+    assert f"nan.ply: [scan] pixel(s) (32, 24) → point {j}" in err and "non-finite" in err, err
+    assert not out_csv.exists()
+    np.save(tmp_path / "r" / "v_index.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    assert main(["-q", "pick", str(tmp_path / "r" / "v.json"), "32,24"]) == 2
+    err = capsys.readouterr().err
+    assert "v_index.npy: cannot read the render's index map" in err and "Traceback" not in err, err
+    np.save(tmp_path / "r" / "v_index.npy", np.zeros(5))
+    assert main(["-q", "pick", str(tmp_path / "r" / "v.json"), "32,24"]) == 2
+    assert "v_index.npy: the index map is a float64 array of shape (5,)" in capsys.readouterr().err
+
+
 def test_compiled_zbuffer_matches_brute_force_and_is_thread_safe(grotto):
     """The compiled kernels: each pixel keeps min (z_eff, row) over the footprint samples that cover
     it (checked against a brute-force loop in numpy), and renders from several threads at once

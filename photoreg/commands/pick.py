@@ -57,7 +57,15 @@ def run(args) -> int:
     index_path = meta_path.with_name(f"{meta_path.stem}_index.npy")
     if not index_path.is_file():
         raise InputError(f"no {index_path.name} beside it (render writes STEM_index.npy)", path=meta_path)
-    index = np.load(index_path)
+    try:
+        index = np.load(index_path)  # allow_pickle=False: an object array is refused, not unpickled
+    except (OSError, ValueError, EOFError) as e:
+        raise InputError(f"cannot read the render's index map ({e}); expected the int64 array render writes: "
+                         "render again", path=index_path) from None
+    if not isinstance(index, np.ndarray) or index.ndim != 2 or not np.issubdtype(index.dtype, np.integer):
+        what = f"{index.dtype} array of shape {index.shape}" if isinstance(index, np.ndarray) else type(index).__name__
+        raise InputError(f"the index map is a {what}; expected the 2-D integer array render writes: render again",
+                         path=index_path)
     scan_path = args.scan or Path(meta.get("scan", ""))
     if not args.scan and not scan_path.is_absolute() and (meta_path.parent / scan_path).is_file():
         scan_path = meta_path.parent / scan_path  # an older render: relative to where it was run
@@ -72,7 +80,7 @@ def run(args) -> int:
                          "scan this render was made from", path=scan_path, field="scan")
     ys, xs = np.nonzero(index >= 0)
     rows = ["u,v,X,Y,Z,point"]
-    missing = []
+    missing, bad = [], []
     for u, v in uv:
         if not (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5):
             raise InputError(f"pixel ({u:g}, {v:g}) is outside the {w}×{h} render", field="pixels")
@@ -87,7 +95,13 @@ def run(args) -> int:
             missing.append(f"({u:g}, {v:g})")
             continue
         X = scan.xyz[j]
+        if not np.isfinite(X).all():
+            bad.append(f"({u:g}, {v:g}) → point {j} {np.round(X, 6).tolist()}")
+            continue
         rows.append(f"{u:g},{v:g},{X[0]:.6f},{X[1]:.6f},{X[2]:.6f},{j}")
+    if bad:  # a render never shows such a point: the scan is not the one it was made from, or is damaged
+        raise InputError(f"pixel(s) {', '.join(bad)} show scan points with non-finite coordinates, not usable as "
+                         "control points: is this the scan the render was made from?", path=scan_path, field="scan")
     text = "\n".join(rows) + "\n"
     if args.out:
         atomic_write(args.out, text)
