@@ -47,6 +47,15 @@ def number(kind=float, *, ge=None, gt=None, le=None, lt=None):
     return parse
 
 
+def file_stem(text: str) -> str:
+    """An argparse ``type``: the base name of output files (``--stem``, ``--name``), a plain name that stays in
+    the output folder (no path separators, not ``.``/``..``, not empty)."""
+    if not text or text in (".", "..") or "/" in text or "\\" in text or "\0" in text:
+        raise argparse.ArgumentTypeError(f"must be a plain file name (no folders: the files go into --out), "
+                                         f"got {text!r}")
+    return text
+
+
 @contextlib.contextmanager
 def flag_errors(flags: dict):
     """Options built from command-line flags: an error of one of their fields (``{"pmvs.poisson_depth":

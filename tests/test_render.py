@@ -580,11 +580,23 @@ def test_cli_render_stem_is_the_camera_names_stem(tmp_path):
                  "--out", str(out)]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["photo.json", "photo.png", "photo_depth.tiff",
                                                     "photo_index.npy", "photo_mask.png"]
+    # a --stem with folders would write outside --out ('../../x' did): refused before any work
+    with pytest.raises(SystemExit) as e:
+        main(["-q", "render", str(tmp_path / "s.ply"), "--camera", str(tmp_path / "cam.json"),
+              "--out", str(tmp_path / "out2"), "--stem", "../x"])
+    assert e.value.code == 2
+    assert not (tmp_path / "out2").exists() and not (tmp_path / "x.png").exists()
+    # a folder in the way of one file: none of the set is written (they were, file by file, up to it)
+    (tmp_path / "out3" / "photo_index.npy").mkdir(parents=True)
+    assert main(["-q", "render", str(tmp_path / "s.ply"), "--camera", str(tmp_path / "cam.json"),
+                 "--out", str(tmp_path / "out3")]) == 2
+    assert sorted(p.name for p in (tmp_path / "out3").iterdir()) == ["photo_index.npy"]
 
 
 def test_cli_pick_refuses_a_damaged_index_map_and_non_finite_points(tmp_path, capsys):
     """A corrupt STEM_index.npy was a numpy ValueError traceback (pickled data); a scan whose picked point is
-    NaN printed 'u,v,nan,...' as a control point with exit 0."""
+    NaN printed 'u,v,nan,...' as a control point with exit 0 (the scan readers now drop NaN points, so such a
+    scan no longer matches the render's index map, which pick says)."""
     from photoreg.cli import main
     from photoreg.formats import load_scan
     from photoreg.synthetic import write_scan_file
@@ -605,7 +617,8 @@ def test_cli_pick_refuses_a_damaged_index_map_and_non_finite_points(tmp_path, ca
     assert main(["-q", "pick", str(tmp_path / "r" / "v.json"), "32,24", "--scan", str(tmp_path / "nan.ply"),
                  "--out", str(out_csv)]) == 2
     err = capsys.readouterr().err
-    assert f"nan.ply: [scan] pixel(s) (32, 24) → point {j}" in err and "non-finite" in err, err
+    # the reader drops (and counts) the NaN point, so the scan is one point short of the render's
+    assert "nan.ply: [scan]" in err and "not the scan this render was made from" in err, err
     assert not out_csv.exists()
     np.save(tmp_path / "r" / "v_index.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
     assert main(["-q", "pick", str(tmp_path / "r" / "v.json"), "32,24"]) == 2

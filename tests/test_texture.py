@@ -297,6 +297,9 @@ def test_cli_texture_json_cameras(plane, tmp_path):
             "--images", str(tmp_path / "images"), "--max-page", "512", "--out", str(blocked)]
     assert main(args) == 2
     assert sorted(p.name for p in blocked.iterdir()) == ["model.glb"]
+    with pytest.raises(SystemExit) as e:  # --name with folders wrote outside --out
+        main(args + ["--name", "../escaped"])
+    assert e.value.code == 2 and not (tmp_path / "escaped.obj").exists()
 
 
 def test_no_view_sees_any_face_is_an_input_error_leaving_no_output(plane, tmp_path):

@@ -21,10 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cli import number, register
+from ..cli import file_stem, number, register
 from ..errors import InputError
 from ..formats.cameras import atomic_write
 from ..jsonio import strict_json
+from ..outputs import output_set
 
 log = logging.getLogger(__name__)
 
@@ -38,7 +39,8 @@ def add_arguments(p) -> None:
     p.add_argument("--name", help="camera to render when the JSON holds several (name or image file name)")
     p.add_argument("--mesh", type=Path, help="the scan's mesh (PLY/OBJ): decides visibility, fills the surface")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--stem", help="output file stem (default: the camera name without its folder and image suffix, "
+    p.add_argument("--stem", type=file_stem,
+                   help="output file stem (default: the camera name without its folder and image suffix, "
                    "'panorama' or 'grid')")
     p.add_argument("--attribute", default="intensity", choices=("intensity", "rgb"))
     p.add_argument("--normalize", default="percentile", choices=("percentile", "rank", "clahe", "minmax", "none"))
@@ -155,20 +157,20 @@ def run(args) -> int:
                                                                  r.image_u8[..., 0], cv2.COLOR_GRAY2BGR)[r.mask])
         vis[depth_edge_mask(r.depth)] = (0, 0, 255)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    _imwrite(out / f"{stem}.png", img)
-    _imwrite(out / f"{stem}_mask.png", (r.mask * 255).astype(np.uint8))
-    _imwrite(out / f"{stem}_depth.tiff", r.depth.astype(np.float32))
-    npy = io.BytesIO()
-    np.save(npy, r.index)
-    atomic_write(out / f"{stem}_index.npy", npy.getvalue())
-    if vis is not None:
-        _imwrite(out / f"{stem}_overlay.png", vis)
     meta = {"scan": str(Path(args.scan).resolve()), "kind": r.kind, "width": r.width, "height": r.height,
             "coverage": r.coverage, "camera": None if camera is None else camera.to_dict(),
             "station": None if r.station is None else np.asarray(r.station).tolist(),
             "stats": {k: (float(v) if isinstance(v, float | np.floating) else v) for k, v in r.stats.items()}}
-    atomic_write(out / f"{stem}.json", json.dumps(strict_json(meta), indent=2, default=str))
+    with output_set(out, "render", last=(f"{stem}.json",)) as tmp:  # the JSON (what pick reads) last
+        _imwrite(tmp / f"{stem}.png", img)
+        _imwrite(tmp / f"{stem}_mask.png", (r.mask * 255).astype(np.uint8))
+        _imwrite(tmp / f"{stem}_depth.tiff", r.depth.astype(np.float32))
+        npy = io.BytesIO()
+        np.save(npy, r.index)
+        atomic_write(tmp / f"{stem}_index.npy", npy.getvalue())
+        if vis is not None:
+            _imwrite(tmp / f"{stem}_overlay.png", vis)
+        atomic_write(tmp / f"{stem}.json", json.dumps(strict_json(meta), indent=2, default=str))
     log.info("wrote %s/%s{.png,_depth.tiff,_index.npy,_mask.png,.json}: coverage %.1f %%", out, stem,
              100 * r.coverage)
     return 0

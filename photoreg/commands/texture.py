@@ -25,7 +25,7 @@ import re
 import time
 from pathlib import Path
 
-from ..cli import flag_errors, register
+from ..cli import file_stem, flag_errors, register
 from ..errors import InputError
 from ..jsonio import strict_json
 from ..outputs import output_set
@@ -51,7 +51,7 @@ def add_arguments(p):
     p.add_argument("--uv-edits", type=Path, help="JSON of manual UV edits (point, displacement|pixels, radius)")
     p.add_argument("--no-glb", action="store_true", help="do not write the GLB")
     p.add_argument("--holdout", help="leave this view out and report held-out PSNR/SSIM in it")
-    p.add_argument("--name", default="model", help="base name of the output files (default: model)")
+    p.add_argument("--name", type=file_stem, default="model", help="base name of the output files (default: model)")
 
 
 def _find(project: Path, names) -> Path | None:

@@ -30,7 +30,7 @@ import logging
 import time
 from pathlib import Path
 
-from ..cli import register
+from ..cli import file_stem, register
 from ..errors import InputError
 from ..formats import read_image
 from ..jsonio import strict_json
@@ -57,7 +57,8 @@ def add_arguments(p):
     p.add_argument("--outside", choices=["affine", "homography"], help="mapping outside the control points' hull")
     p.add_argument("--max-page", type=int, help="texture page side limit (default 8192)")
     p.add_argument("--no-glb", action="store_true", help="do not write the GLB")
-    p.add_argument("--name", default="wall", help="base name of the textured mesh files (default: wall)")
+    p.add_argument("--name", type=file_stem, default="wall",
+                   help="base name of the textured mesh files (default: wall)")
 
 
 def _load_config(project: Path):
