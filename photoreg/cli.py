@@ -122,7 +122,7 @@ def _add_demo(p):
                    help="output folder (default: ./demo)")
     p.set_defaults(out_arg="DIR")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--photos", type=int, default=12, help="number of photos of the grotto")
+    p.add_argument("--photos", type=number(int, ge=2), default=12, help="number of photos of the grotto (≥ 2)")
     p.add_argument("--quick", action="store_true", help="smaller photos and scan")
 
 

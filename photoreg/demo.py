@@ -22,7 +22,13 @@ def run_demo(folder, *, seed: int = 0, n_photos: int = 12, quick: bool = False, 
     t0 = time.perf_counter()
     gt_path = folder / "ground_truth.json"
     if gt_path.is_file():
-        echo(f"using the grotto already in {folder} (delete the folder to make it again)")
+        made = json.loads(gt_path.read_text())
+        meta = made.get("meta", {})
+        asked = {"seed": seed, "photos": n_photos}
+        has = {"seed": made.get("seed"), "photos": meta.get("n_photos")}
+        differ = [f"{k} {has[k]} (asked {asked[k]})" for k in asked if has[k] is not None and has[k] != asked[k]]
+        echo(f"using the grotto already in {folder}" + (f", made with {', '.join(differ)}" if differ else "")
+             + " (delete the folder to make it again)")
     else:
         echo(f"making the synthetic grotto (seed {seed}, {n_photos} photos) in {folder}")
         scene = make_grotto(seed, n_photos=n_photos, scale=0.5 if quick else 1.0)

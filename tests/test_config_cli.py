@@ -218,6 +218,22 @@ def test_a_folder_given_for_a_file_and_a_file_for_a_folder_are_named_as_such(tmp
     assert "making the synthetic grotto" not in r.stdout and "Traceback" not in r.stderr
 
 
+def test_demo_photo_count_is_checked_and_an_existing_grotto_made_otherwise_is_said(tmp_path):
+    """``demo --photos 0`` made one photo and ``-3`` went on; a folder with a grotto made with another count was
+    reused without a word about it."""
+    import json
+
+    r = _cli("demo", "--photos", "0", str(tmp_path / "d"))
+    assert r.returncode == 2 and "--photos: must be an integer ≥ 2, got '0'" in r.stderr, r.stderr
+    assert not (tmp_path / "d").exists()
+    d = tmp_path / "old"
+    d.mkdir()
+    (d / "ground_truth.json").write_text(json.dumps({"seed": 0, "cameras": [], "meta": {"n_photos": 5}}))
+    r = _cli("demo", "--photos", "7", str(d))  # then register says the folder has no scan
+    assert f"using the grotto already in {d}, made with photos 5 (asked 7)" in r.stdout, r.stdout
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+
+
 def test_cli_info_reads_camera_folders_and_glb(tmp_path):
     import numpy as np
 
