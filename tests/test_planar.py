@@ -492,6 +492,10 @@ def test_manual_points_outside_image_vertex_and_duplicates(tmp_path):
     assert pts[0].xyz == (0.5, 0.0, 0.5) and pts[0].mosaic == (50.5, 50.0)
     with pytest.raises(InputError, match="cp.csv.*from the wall mesh"):
         resolve_control_points(pts, frame, mos, mesh=mesh)
+    # decimal commas in a comma file split every number: the extra fields were dropped without a word
+    p.write_text("# manual points\nname,vertex,u,v\n\nA,3,50.5,60\nB,4,100,5,200,25\n")
+    with pytest.raises(InputError, match=r"line 5: 6 fields, the header has 4 \(decimal commas"):
+        read_control_points(p)
     j = tmp_path / "cp.json"
     j.write_text(json.dumps({"plane": ["v0", "v1", "v2"], "points": [{"vertex": 1, "mosaic": [3, 4]}]}))
     pts, plane = read_control_points(j)

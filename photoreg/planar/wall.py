@@ -570,7 +570,9 @@ def read_control_points(path) -> tuple[list[ManualPoint], list | None]:
             text = path.read_text()
         except OSError as e:
             raise InputError(f"cannot read: {e}", path=path) from None
-        lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+        numbered = [(k + 1, ln) for k, ln in enumerate(text.splitlines())
+                    if ln.strip() and not ln.lstrip().startswith("#")]
+        lines = [ln for _, ln in numbered]
         if not lines:
             raise InputError("the control-point file is empty", path=path)
         dialect = csv.Sniffer().sniff(lines[0], delimiters=",;\t ") if len(lines[0]) else csv.excel
@@ -580,7 +582,14 @@ def read_control_points(path) -> tuple[list[ManualPoint], list | None]:
         rd.fieldnames = [f.strip().lower() for f in rd.fieldnames]
         alias = {"mosaic_x": "u", "mosaic_y": "v", "px": "u", "py": "v", "vertex_id": "vertex", "id": "name"}
         rd.fieldnames = [alias.get(f, f) for f in rd.fieldnames]
-        entries = [{k: (v.strip() if isinstance(v, str) else v) for k, v in r.items() if k} for r in rd]
+        entries = []
+        for r in rd:
+            if r.get(None):  # more fields than the header: e.g. decimal commas in a comma-separated file
+                hint = " (decimal commas? use a point as the decimal separator)" if dialect.delimiter == "," else ""
+                n = len(rd.fieldnames) + len(r[None])
+                raise InputError(f"line {numbered[rd.line_num - 1][0]}: {n} fields, the header has "
+                                 f"{len(rd.fieldnames)}{hint}", path=path, field="control_points")
+            entries.append({k: (v.strip() if isinstance(v, str) else v) for k, v in r.items() if k})
         if dialect.delimiter != ",":  # semicolon / tab files (European locales) may use decimal commas
             entries = [{k: (v.replace(",", ".") if isinstance(v, str) and k != "name" else v) for k, v in e.items()}
                        for e in entries]
