@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 from dataclasses import dataclass
+from pathlib import Path
 
 import pytest
 
@@ -232,6 +233,26 @@ def test_demo_photo_count_is_checked_and_an_existing_grotto_made_otherwise_is_sa
     r = _cli("demo", "--photos", "7", str(d))  # then register says the folder has no scan
     assert f"using the grotto already in {d}, made with photos 5 (asked 7)" in r.stdout, r.stdout
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+
+
+def test_configs_shipped_are_valid_and_default_toml_holds_the_defaults():
+    """configs/default.toml is documented as the defaults: its [register] formats had lost openmvs, so a user who
+    started from it got no OpenMVS scene. Every shipped preset must also pass the project reader's checks."""
+    import importlib
+
+    from photoreg.pipeline import PROJECT_TABLES, read_project_config
+
+    root = Path(__file__).resolve().parents[1] / "configs"
+    presets = sorted(root.glob("*.toml"))
+    assert len(presets) >= 2
+    for f in presets:
+        read_project_config(f)
+    for table, values in read_project_config(root / "default.toml").items():
+        mod, cls = PROJECT_TABLES[table]
+        defaults = getattr(importlib.import_module(mod), cls)()
+        for key, value in values.items():
+            d = getattr(defaults, key)
+            assert (list(d) if isinstance(d, tuple) else d) == value, (table, key, value, d)
 
 
 def test_cli_info_reads_camera_folders_and_glb(tmp_path):
