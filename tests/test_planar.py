@@ -334,6 +334,9 @@ def test_mosaic_disconnected_photo_is_an_error():
 
     with pytest.raises(RegistrationError, match="do not overlap"):
         build_mosaic([a, b, noise], names=["a", "b", "noise"])
+    # no pair at all: the message counts the pairs screened (it said 'screened 0 candidate pairs' for 1)
+    with pytest.raises(RegistrationError, match=r"1 pair\(s\) screened, 0 passed the screening"):
+        build_mosaic([a, noise], names=["a", "noise"])
 
 
 # ============================================================================ wall frame and ortho image

@@ -664,8 +664,9 @@ def build_mosaic(images, *, names=None, intrinsics=None, config: MosaicConfig | 
         edges.append((i, j, float(len(pa))))
     times["match"] = round(time.perf_counter() - t, 3)
     if n > 1 and not edges:
-        raise RegistrationError(f"no two of the {n} photos overlap enough to be mosaicked "
-                                f"(screened {len(cand)} candidate pairs); photos must overlap by ~30 % or more")
+        raise RegistrationError(f"no two of the {n} photos overlap enough to be mosaicked ({n * (n - 1) // 2} "
+                                f"pair(s) screened, {len(cand)} passed the screening, {len(pairs)} matched without "
+                                "enough inliers); photos must overlap by ~30 % or more")
 
     # 3. reference, spanning tree, joint adjustment
     t = time.perf_counter()
