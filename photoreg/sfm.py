@@ -598,21 +598,24 @@ def _photoreg_features(photos: list[_Photo], image_dir: Path, pairs: list[tuple[
 # ============================================================================== run_sfm
 def run_sfm(image_paths: Sequence, work_dir, *, config: SfMConfig | None = None,
             known_cameras: dict[str, Camera] | None = None, positions: dict[str, np.ndarray] | None = None,
-            progress: ProgressFn | None = None) -> SfMModel:
+            progress: ProgressFn | None = None, reuse_database: bool = False) -> SfMModel:
     """Structure from motion over ``image_paths`` (see the module docstring).
 
     ``work_dir`` receives ``images/`` (SfM images), ``database.db`` and ``sparse/``; an existing
-    database there is replaced. ``known_cameras`` maps image names (file names) to full-resolution
-    intrinsics; ``positions`` maps names to approximate centres (for ``pairing="spatial"``).
+    database there is replaced, unless ``reuse_database`` (pycolmap features only) and the earlier run finished
+    its feature extraction: then the pairs it has matched are not matched again, so a run interrupted in
+    matching (hours on hundreds of photos) goes on where it stopped. The caller keeps
+    ``work_dir`` to one set of photos and options. ``known_cameras`` maps image names (file names) to
+    full-resolution intrinsics; ``positions`` maps names to approximate centres (for ``pairing="spatial"``).
     Raises :class:`ReconstructionError` when no model could be built, naming what was found.
     """
     with _colmap_log_level():
         return _run_sfm(image_paths, work_dir, config=config, known_cameras=known_cameras, positions=positions,
-                        progress=progress)
+                        progress=progress, reuse_database=reuse_database)
 
 
 def _run_sfm(image_paths: Sequence, work_dir, *, config: SfMConfig | None, known_cameras, positions,
-             progress: ProgressFn | None) -> SfMModel:
+             progress: ProgressFn | None, reuse_database: bool = False) -> SfMModel:
     from ._colmap import pycolmap
 
     cfg = config or SfMConfig()
@@ -632,9 +635,21 @@ def _run_sfm(image_paths: Sequence, work_dir, *, config: SfMConfig | None, known
     work.mkdir(parents=True, exist_ok=True)
     image_dir = work / "images"
     db_path = work / "database.db"
-    for p in (db_path, Path(str(db_path) + "-wal"), Path(str(db_path) + "-shm")):
-        if p.exists():
-            p.unlink()
+    reused = None
+    done_marker = work / "features.done"  # extraction finished: resumed at matching (each group gets one camera)
+    if reuse_database and cfg.features == "colmap" and db_path.is_file() and done_marker.is_file():
+        try:
+            with pycolmap.Database.open(db_path) as db:
+                reused = (db.num_images(), db.num_matched_image_pairs())
+        except Exception as e:  # noqa: BLE001 - a damaged database is made again
+            log.warning("%s: the database of an earlier run cannot be read (%s); it is made again", db_path, e)
+    if reused is None:
+        for p in (db_path, Path(str(db_path) + "-wal"), Path(str(db_path) + "-shm"), done_marker):
+            if p.exists():
+                p.unlink()
+    else:
+        log.info("%s: an interrupted run's database (%d photos, %d matched pairs): only what it lacks is done",
+                 db_path, *reused)
     sparse = work / "sparse"
     if sparse.exists():
         shutil.rmtree(sparse)
@@ -706,6 +721,8 @@ def _run_sfm(image_paths: Sequence, work_dir, *, config: SfMConfig | None, known
                 pycolmap.Database.open(db_path).close()  # import_images needs an existing database
             pycolmap.import_images(db_path, image_dir, camera_mode=mode, image_names=members, options=reader)
     t_extract = time.perf_counter() - t
+    if cfg.features == "colmap":
+        done_marker.write_text("feature extraction finished\n")
 
     with pycolmap.Database.open(db_path) as db:
         db_images = {im.name: im for im in db.read_all_images()}
@@ -828,7 +845,8 @@ def _run_sfm(image_paths: Sequence, work_dir, *, config: SfMConfig | None, known
             model.unregistered[nm] = other.get(nm) or _reason(diag, nm, reg)
     model.stats.update(t_extract=t_extract, t_match=t_match, t_map=t_map, t_total=time.perf_counter() - t_start,
                        pairs=len(pairs), models=len(recs), features=cfg.features, pairing=cfg.pairing,
-                       max_image_size=cfg.max_image_size, verified_pairs=diag["n_verified"])
+                       max_image_size=cfg.max_image_size, verified_pairs=diag["n_verified"],
+                       reused_database=None if reused is None else {"photos": reused[0], "matched_pairs": reused[1]})
     log.info("SfM: %d/%d photos registered, %d points (%.1f s: extract %.1f, match %.1f, map %.1f)",
              len(reg), len(names), model.num_points, model.stats["t_total"], t_extract, t_match, t_map)
     stage(5, "done")

@@ -155,6 +155,56 @@ def test_sfm_with_photoreg_features(shared_data, tmp_path):
     assert e[:, 0].max() < 0.1 and e[:, 1].max() < 0.015, e
 
 
+def test_sfm_interrupted_in_matching_resumes_with_the_pairs_it_had(shared_data, tmp_path):
+    """Hours of matching on hundreds of photos were lost when a run was killed: the database went with the step's
+    temporary folder and was made again. With ``reuse_database`` (what register does, in a folder that outlives a
+    killed run), a database whose feature extraction finished is kept and only the pairs it lacks are matched.
+
+    Interruption emulated on five fountain photos at 600 px: one photo's pairs are deleted, and one kept pair's
+    inliers halved (a marker: a pair matched again would have them all back)."""
+    from photoreg._colmap import pycolmap
+
+    images, gt = _strecha(shared_data, "fountain-P11")
+    images = images[:5]
+    cfg = SfMConfig(max_image_size=600, max_num_features=2048, num_threads=2)
+    known = _intrinsics({p.name: gt[p.name] for p in images})
+    work = tmp_path / "sfm"
+    m1 = run_sfm(images, work, config=cfg, known_cameras=known, reuse_database=True)
+    assert m1.stats["reused_database"] is None and len(m1.cameras) == 5
+    db_path = work / "database.db"
+    with pycolmap.Database.open(db_path) as db:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        n_pairs = db.num_matched_image_pairs()
+        gone = ids[images[2].name]
+        for other in ids.values():
+            if other != gone and db.exists_matches(gone, other):
+                db.delete_matches(gone, other)
+                db.delete_two_view_geometry(gone, other)
+        a, b = ids[images[0].name], ids[images[1].name]
+        tvg = db.read_two_view_geometry(a, b)
+        full = len(tvg.inlier_matches)
+        tvg.inlier_matches = tvg.inlier_matches[: full // 2]
+        db.update_two_view_geometry(a, b, tvg)
+        kept = db.num_matched_image_pairs()
+    assert kept < n_pairs
+    m2 = run_sfm(images, work, config=cfg, known_cameras=known, reuse_database=True)
+    assert m2.stats["reused_database"] == {"photos": 5, "matched_pairs": kept}
+    assert len(m2.cameras) == 5
+    with pycolmap.Database.open(db_path) as db:
+        assert db.num_matched_image_pairs() == n_pairs  # the lost pairs matched again
+        assert len(db.read_two_view_geometry(a, b).inlier_matches) == full // 2  # the kept pair was not
+    # the same model up to its similarity: relative rotations between the photos agree
+    from photoreg.align import rotation_angle_deg
+
+    n0 = images[0].name
+    for p in images[1:]:
+        r1 = m1.cameras[p.name].R @ m1.cameras[n0].R.T
+        r2 = m2.cameras[p.name].R @ m2.cameras[n0].R.T
+        assert rotation_angle_deg(r1 @ r2.T) < 0.2, p.name
+    m3 = run_sfm(images, work, config=cfg, known_cameras=known)  # not asked: made again
+    assert m3.stats["reused_database"] is None
+
+
 def test_retrieval_pairs_follow_the_capture_order(shared_data):
     """Vocabulary-free retrieval pairing: fountain was shot along an arc, so similar photos are neighbours."""
     import cv2

@@ -332,8 +332,23 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         from ..sfm import SfMConfig, run_sfm
 
         scfg = SfMConfig(**cfg.sfm)
-        say(f"structure from motion over {len(readable)} photos")
-        model = run_sfm(readable, tmp / "colmap_work", config=scfg, progress=progress)
+        # features and matches go to a folder that outlives a killed run (the step's tmp does not): the next run
+        # with the same photos and options reuses them (hours on hundreds of photos) and maps
+        partial = project.work / f".01_sfm.partial-{fp}"
+        for stale in project.work.glob(".01_sfm.partial-*"):
+            if stale != partial:
+                shutil.rmtree(stale, ignore_errors=True)
+        resumed = (partial / "database.db").is_file()
+        say(f"structure from motion over {len(readable)} photos"
+            + (" (resuming: the features and matches of the interrupted run are kept)" if resumed else ""))
+        try:
+            model = run_sfm(readable, partial, config=scfg, progress=progress, reuse_database=True)
+        except PhotoregError:  # no model from these photos and options: a rerun would fail alike
+            shutil.rmtree(partial, ignore_errors=True)
+            raise
+        os.replace(partial, tmp / "colmap_work")
+        model.database_path = tmp / "colmap_work" / "database.db"
+        model.image_dir = tmp / "colmap_work" / "images"
         save_model(model, tmp / "model")
         return {**model.summary()}
 
