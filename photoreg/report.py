@@ -86,6 +86,8 @@ def write_report(project: Project, report: dict, *, photos_dir: Path, scan_loade
     import cv2
 
     from .camera import Camera
+    from .errors import InputError
+    from .formats import read_image
     from .resection import reprojection_errors
 
     rd = project.report_dir
@@ -98,7 +100,10 @@ def write_report(project: Project, report: dict, *, photos_dir: Path, scan_loade
         if control and name in control:
             uv, X = control[name]
             e = reprojection_errors(cam, uv, X)
-            photo = cv2.imread(str(photos_dir / name), cv2.IMREAD_COLOR)
+            try:  # the stored pixels, which the cameras refer to (the one reader does not apply an EXIF Orientation)
+                photo = read_image(photos_dir / name, "photo", cv2.IMREAD_COLOR)
+            except InputError:
+                photo = None
             if photo is not None and len(X):
                 sel = np.linspace(0, len(X) - 1, min(len(X), 1500)).astype(int)
                 ov = f"overlays/{Path(name).stem}.png"

@@ -353,12 +353,12 @@ def _prepare_images(paths: list[Path], image_dir: Path, max_size: int | None, jp
                     progress: ProgressFn | None) -> list[_Photo]:
     import cv2
 
+    from .formats import read_image
+
     image_dir.mkdir(parents=True, exist_ok=True)
     photos = []
     for i, p in enumerate(paths):
-        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise InputError("cannot read the image (missing, or not a format OpenCV reads)", path=p)
+        img = read_image(p, "photo")  # the stored pixels, as pycolmap reads them (cv2.imread failed on a turned TIFF)
         h, w = img.shape[:2]
         dst = image_dir / p.name
         if max_size is not None and max(w, h) > max_size:
@@ -467,12 +467,12 @@ def select_pairs(names: Sequence[str], method: str = "exhaustive", *, overlap: i
 
 
 def _thumbnail(path: Path, size: int = 480) -> np.ndarray:
-    """Grey image with the longer side at most ``size`` (read at a reduced scale where OpenCV can)."""
+    """Grey image with the longer side at most ``size``."""
     import cv2
 
-    g = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if g is None:
-        raise InputError("cannot read the SfM image", path=path)
+    from .formats import read_image
+
+    g = read_image(path, "SfM image", cv2.IMREAD_GRAYSCALE)  # the stored pixels, as pycolmap reads them
     s = size / max(g.shape)
     if s < 1:
         g = cv2.resize(g, (max(1, round(g.shape[1] * s)), max(1, round(g.shape[0] * s))), interpolation=cv2.INTER_AREA)
@@ -545,6 +545,7 @@ def _photoreg_features(photos: list[_Photo], image_dir: Path, pairs: list[tuple[
     """Match every pair with photoreg.match; merge points into keypoints. Returns (keypoints, matches)."""
     import cv2
 
+    from .formats import read_image
     from .match import MatchConfig, match_images
 
     mcfg = MatchConfig(**{"ransac_threshold": max(1.0, config.verification_max_error / 2), **config.match_options})
@@ -554,10 +555,8 @@ def _photoreg_features(photos: list[_Photo], image_dir: Path, pairs: list[tuple[
         if nm in gray:
             gray[nm] = gray.pop(nm)  # most recently used last
         else:
-            g = cv2.imread(str(image_dir / nm), cv2.IMREAD_GRAYSCALE)
-            if g is None:
-                raise InputError("cannot read the SfM image", path=image_dir / nm)
-            gray[nm] = g
+            # the stored pixels (not turned by an EXIF Orientation): the keypoints go to pycolmap, which reads those
+            gray[nm] = read_image(image_dir / nm, "SfM image", cv2.IMREAD_GRAYSCALE)
             while len(gray) > 16:
                 gray.pop(next(iter(gray)))
         return gray[nm]

@@ -158,6 +158,49 @@ def test_truncated_images_are_refused_and_real_ones_are_not(tmp_path, shared_dat
     assert not flagged, flagged[:5]
 
 
+def test_exif_orientation_is_not_applied_by_any_reader_of_a_photo(tmp_path):
+    """pycolmap reads a photo's stored pixels, but OpenCV turned a photo with EXIF Orientation 6/8 for every flag
+    but IMREAD_UNCHANGED: SfM saw a 60×40 image where locate (IMREAD_COLOR), the registration's readability
+    check and the report's overlays saw it 40×60. The one reader now returns the stored pixels whatever the flags,
+    the tag is read (JPEG APP1 and TIFF) and register says which photo carries one."""
+    import cv2
+    import numpy as np
+
+    Image = pytest.importorskip("PIL.Image")
+    from photoreg.formats import exif_orientation, read_image
+    from photoreg.pipeline.register import _note_orientation
+    from photoreg.sfm import _prepare_images, _thumbnail
+
+    a = np.zeros((40, 60, 3), np.uint8)
+    a[:10, :20] = 255
+    im = Image.fromarray(a)
+    jpg, tif, plain = tmp_path / "IMG_6.jpg", tmp_path / "IMG_8.tif", tmp_path / "plain.jpg"
+    ex = im.getexif()
+    ex[0x0112] = 6
+    im.save(jpg, exif=ex.tobytes())
+    im.save(tif, tiffinfo={274: 8})
+    im.save(plain)
+    assert [exif_orientation(p.read_bytes()) for p in (jpg, tif, plain)] == [6, 8, 1]
+    assert exif_orientation(b"") == 1 and exif_orientation(b"\xff\xd8\xff\xe1\x00") == 1
+    for p in (jpg, tif):
+        for flags, shape in ((None, (40, 60, 3)), (cv2.IMREAD_UNCHANGED, (40, 60, 3)), (cv2.IMREAD_COLOR, (40, 60, 3)),
+                             (cv2.IMREAD_GRAYSCALE, (40, 60)), (cv2.IMREAD_REDUCED_GRAYSCALE_2, (20, 30))):
+            assert read_image(p, "photo", flags).shape == shape, (p.name, flags)
+        assert _thumbnail(p).shape == (40, 60)
+    rng = np.random.default_rng(0)
+    px = rng.integers(0, 255, (4, 6, 3)).astype(np.uint8)
+    for o in range(1, 9):  # OpenCV's TIFF decoder applies every orientation whatever the flags: undone
+        Image.fromarray(px).save(tmp_path / "t.tif", tiffinfo={274: o})
+        assert np.array_equal(read_image(tmp_path / "t.tif")[:, :, ::-1], px), o
+    # the SfM images: cv2.imread refused a turned TIFF ("cannot read the image"), stopping SfM
+    (ph,) = _prepare_images([tif], tmp_path / "images", None, 95, None)
+    assert (ph.width, ph.height) == (60, 40)
+    said = []
+    for p in (jpg, tif, plain):
+        _note_orientation(p, said.append)
+    assert len(said) == 2 and said[0].startswith("IMG_6.jpg: EXIF Orientation 6") and "IMG_8.tif" in said[1], said
+
+
 def test_empty_image_files_are_refused_by_the_one_reader(tmp_path, shared_data):
     """A 0-byte image was an OpenCV assertion traceback (``!buf.empty()`` in imdecode) in every command; now the
     one reader refuses it naming the file, commands exit 2 leaving no output, and ``register`` skips it as it

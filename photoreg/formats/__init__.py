@@ -21,7 +21,7 @@ from ..errors import InputError
 from ..scan import Scan, ScanImage
 
 __all__ = ["load_scan", "load_scans", "list_scan_images", "detect_scan_format", "merge_scans", "read_image",
-           "image_problem",
+           "image_problem", "exif_orientation",
            "SCAN_FORMATS", "SCAN_SUFFIXES"]
 
 log = logging.getLogger(__name__)
@@ -67,10 +67,54 @@ def image_problem(data: bytes) -> str | None:
     return None
 
 
+#: EXIF Orientation values → what a viewer does to the stored pixels before showing them
+EXIF_ORIENTATIONS = {2: "mirrored", 3: "rotated 180°", 4: "mirrored vertically", 5: "mirrored and rotated 90°",
+                     6: "rotated 90° clockwise", 7: "mirrored and rotated 90°", 8: "rotated 90° counter-clockwise"}
+
+
+def exif_orientation(data: bytes) -> int:
+    """The EXIF Orientation tag (274) of a JPEG's APP1 segment or of a TIFF's first IFD; 1 (as stored) when the
+    file has none or it cannot be parsed."""
+    tiff = None
+    if data[:2] == b"\xff\xd8":
+        i, n = 2, len(data)
+        while i + 4 <= n and data[i] == 0xFF:
+            m = data[i + 1]
+            if m == 0xFF:
+                i += 1
+                continue
+            if m in (0xDA, 0xD9):  # start of scan: no more header segments
+                break
+            seg = int.from_bytes(data[i + 2:i + 4], "big")
+            if m == 0xE1 and data[i + 4:i + 10] == b"Exif\0\0":
+                tiff = data[i + 10:i + 2 + seg]
+                break
+            i += 2 + seg
+    elif data[:4] in (b"II*\0", b"MM\0*"):
+        tiff = data
+    if not tiff or tiff[:2] not in (b"II", b"MM"):
+        return 1
+    bo = "little" if tiff[:2] == b"II" else "big"
+    ifd = int.from_bytes(tiff[4:8], bo)
+    count = int.from_bytes(tiff[ifd:ifd + 2], bo)
+    for k in range(count):
+        e = ifd + 2 + 12 * k
+        if e + 12 > len(tiff):
+            break
+        if int.from_bytes(tiff[e:e + 2], bo) == 274:
+            v = int.from_bytes(tiff[e + 8:e + 10], bo)
+            return v if v in EXIF_ORIENTATIONS else 1
+    return 1
+
+
 def read_image(path, what: str = "image", flags: int | None = None):
     """An image file as OpenCV reads it (``flags`` default ``IMREAD_UNCHANGED``); a missing, empty, truncated or
     undecodable file raises :class:`InputError` naming it (checked first: OpenCV would only print a
-    warning, and decodes a truncated JPEG into a grey lower part)."""
+    warning, and decodes a truncated JPEG into a grey lower part).
+
+    The stored pixels are returned whatever the flags: an EXIF Orientation tag is not applied (OpenCV applies it
+    for every flag but ``IMREAD_UNCHANGED``), because pycolmap reads the stored pixels too, and every camera
+    photoreg computes or writes refers to the image as its file stores it (see :func:`exif_orientation`)."""
     import cv2
     import numpy as np
 
@@ -86,10 +130,27 @@ def read_image(path, what: str = "image", flags: int | None = None):
     why = image_problem(data)
     if why is not None:
         raise InputError(f"{what}: {why}", path=path)
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED if flags is None else flags)
+    if flags is None or flags == cv2.IMREAD_UNCHANGED:
+        flags = cv2.IMREAD_UNCHANGED  # never applies the orientation
+    else:
+        flags |= cv2.IMREAD_IGNORE_ORIENTATION
+    buf = np.frombuffer(data, np.uint8)
+    turn = exif_orientation(data) if data[:4] in (b"II*\0", b"MM\0*") else 1
+    if turn != 1:  # OpenCV's TIFF decoder turns the image whatever the flags (and squashes it when reducing)
+        full = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+        if full is not None:
+            ok, untagged = cv2.imencode(".tiff", np.ascontiguousarray(_UNTURN[turn](full)))
+            buf = untagged if ok else buf
+    img = cv2.imdecode(buf, flags)
     if img is None:
         raise InputError(f"cannot decode {what} (not an image OpenCV can read?)", path=path)
     return img
+
+
+#: EXIF Orientation → the operation that gives back the stored pixels from the image a viewer shows
+_UNTURN = {1: lambda a: a, 2: lambda a: a[:, ::-1], 3: lambda a: a[::-1, ::-1], 4: lambda a: a[::-1],
+           5: lambda a: a.swapaxes(0, 1), 6: lambda a: a.swapaxes(0, 1)[::-1],
+           7: lambda a: a[::-1, ::-1].swapaxes(0, 1), 8: lambda a: a.swapaxes(0, 1)[:, ::-1]}
 
 
 #: format key → human description (used in error messages)

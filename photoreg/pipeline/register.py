@@ -152,6 +152,20 @@ def _read_photo(path: Path):
     return read_image(path, "photo", cv2.IMREAD_COLOR)
 
 
+def _note_orientation(path: Path, say) -> None:
+    """Say so when a photo carries an EXIF Orientation tag: photoreg, as pycolmap, uses the stored pixels (the one
+    image reader does not turn them), so the photo's camera, overlay and texture are for the image as stored,
+    not as a viewer shows it."""
+    from ..formats import EXIF_ORIENTATIONS, exif_orientation
+
+    with open(path, "rb") as f:
+        o = exif_orientation(f.read(1 << 20))
+    if o != 1:
+        say(f"{path.name}: EXIF Orientation {o} (viewers show it {EXIF_ORIENTATIONS[o]}) is not applied: as in "
+            "COLMAP, its camera is for the pixels as stored; to register it as shown, rotate the pixels "
+            "themselves (e.g. exiftran -ai, or jpegtran) and drop the tag")
+
+
 def _scan_for_matching(scan, cfg: RegisterConfig) -> tuple[str, str | None]:
     """(attribute, reason-if-unusable). ``auto``: the scan's colour when it has real colour (a scanner camera's:
     the photos' own modality, so features match), else its intensity, else grey colour."""
@@ -302,6 +316,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
             say(f"skipping {p.name}: {skipped[p.name]}")
             continue
         readable.append(p)
+        _note_orientation(p, say)
     if not readable:
         raise InputError("none of the photos can be read", path=project.root / "photos")
     manual, manual_labels, manual_digests = _manual_control_points(project, photos, readable, say)
