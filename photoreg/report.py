@@ -93,7 +93,11 @@ def write_report(project: Project, report: dict, *, photos_dir: Path, scan_loade
     rd = project.report_dir
     rd.mkdir(parents=True, exist_ok=True)
     rows = []
+    stems = [Path(n).stem for n in report.get("cameras", {})]
     for name in sorted(report.get("cameras", {})):
+        # a photo's files are named by its stem, by its whole name where another photo shares the stem (IMG_1.jpg
+        # and IMG_1.png drew onto the same overlays/IMG_1.png, both rows showing the last)
+        key = Path(name).stem if stems.count(Path(name).stem) == 1 else Path(name).name
         cam = Camera.from_dict(report["cameras"][name])
         d = report["per_image"].get(name, {})
         ov = hist = None
@@ -106,9 +110,9 @@ def write_report(project: Project, report: dict, *, photos_dir: Path, scan_loade
                 photo = None
             if photo is not None and len(X):
                 sel = np.linspace(0, len(X) - 1, min(len(X), 1500)).astype(int)
-                ov = f"overlays/{Path(name).stem}.png"
+                ov = f"overlays/{key}.png"
                 overlay_png(photo, cam, X[sel], e[sel], rd / ov, rejected=(rejected or {}).get(name))
-            hist = f"residuals/{Path(name).stem}.png"
+            hist = f"residuals/{key}.png"
             residual_histogram_png(e, rd / hist)
         rows.append((name, cam, d, ov, hist))
     write_json_atomic(rd / "report.json", report)

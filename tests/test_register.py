@@ -389,3 +389,30 @@ def test_one_photo_with_manual_points_carries_the_whole_model(unlike_grotto, tmp
     ev = rep["ground_truth"]
     assert ev["registered"] == N_PHOTOS, rep["skipped"]
     assert ev["median"]["rotation_deg"] < 0.15 and ev["median"]["centre_m"] < 0.01, ev["median"]
+
+
+def test_report_files_of_photos_sharing_a_stem_do_not_overwrite_each_other(tmp_path):
+    """IMG_1.jpg and IMG_1.png are two photos of one project: the report drew both onto overlays/IMG_1.png (and
+    residuals/IMG_1.png), both rows showing the last. They now get a file each, named by the whole name."""
+    import cv2
+
+    from photoreg.pipeline import Project
+    from photoreg.report import write_report
+
+    (tmp_path / "photos").mkdir()
+    cam = Camera(64, 48, 50.0, 50.0, 31.5, 23.5, R=np.eye(3), t=np.zeros(3))
+    cv2.imwrite(str(tmp_path / "photos" / "IMG_1.jpg"), np.zeros((48, 64, 3), np.uint8))
+    cv2.imwrite(str(tmp_path / "photos" / "IMG_1.png"), np.full((48, 64, 3), 255, np.uint8))
+    cv2.imwrite(str(tmp_path / "photos" / "IMG_2.jpg"), np.zeros((48, 64, 3), np.uint8))
+    X = np.random.default_rng(0).uniform([-1, -1, 4], [1, 1, 6], (20, 3))
+    uv = cam.project(X)
+    names = ["IMG_1.jpg", "IMG_1.png", "IMG_2.jpg"]
+    report = {"cameras": {n: cam.to_dict() for n in names}, "per_image": {}, "photos": 3}
+    html = write_report(Project(tmp_path), report, photos_dir=tmp_path / "photos",
+                        control={n: (uv, X) for n in names}).read_text()
+    rd = tmp_path / "report"
+    assert sorted(p.name for p in (rd / "overlays").iterdir()) == ["IMG_1.jpg.png", "IMG_1.png.png", "IMG_2.png"]
+    assert sorted(p.name for p in (rd / "residuals").iterdir()) == ["IMG_1.jpg.png", "IMG_1.png.png", "IMG_2.png"]
+    a, b = (cv2.imread(str(rd / "overlays" / f"IMG_1.{s}.png")) for s in ("jpg", "png"))
+    assert a.mean() < b.mean()  # each drawn on its own photo
+    assert "overlays/IMG_1.jpg.png" in html and "overlays/IMG_1.png.png" in html
