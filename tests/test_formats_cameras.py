@@ -553,6 +553,8 @@ def test_mvstex_round_trip_and_convention(tmp_path):
     assert detect_camera_format(files[0]) == "mvstex"
     with pytest.raises(InputError, match="lens distortion"):
         mvstex.write_mvstex_cameras(tmp_path / "d", [cams[0].copy(dist=[0.1, 0, 0, 0, 0])])
+    with pytest.raises(InputError, match=r"share a file stem \(IMG_1.jpg and IMG_1.png\)"):  # named the folder only
+        mvstex.write_mvstex_cameras(tmp_path / "s", cams[:2], image_names=["IMG_1.jpg", "IMG_1.png"])
     (tmp_path / "x").mkdir()
     (tmp_path / "x" / "a.cam").write_text("0 0 0 1 0 0 0 1 0 0 0 1\n0.8 0 0 1 0.5 0.5\n")
     with pytest.raises(InputError, match="no image a.jpg"):

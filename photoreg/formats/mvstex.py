@@ -74,9 +74,11 @@ def write_mvstex_cameras(folder, cameras: Sequence[Camera], *, image_names=None)
     folder = Path(folder)
     names = resolve_names(cameras, image_names)
     stems = [Path(n).stem for n in names]
-    if len(set(stems)) != len(stems):
-        raise InputError("two images share a file stem; mvs-texturing pairs <stem>.cam with <stem>.<ext>",
-                         path=folder)
+    shared = sorted({s for s in stems if stems.count(s) > 1})
+    if shared:
+        clash = "; ".join(" and ".join(n for n in names if Path(n).stem == s) for s in shared)
+        raise InputError(f"photos share a file stem ({clash}): mvs-texturing pairs <stem>.cam with one <stem>.jpg; "
+                         "rename one of them", field="image_names")
     folder.mkdir(parents=True, exist_ok=True)
     return [atomic_write(folder / f"{s}.cam", mvstex_lines(c)) for c, s in zip(cameras, stems)]
 

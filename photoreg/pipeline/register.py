@@ -319,6 +319,11 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         _note_orientation(p, say)
     if not readable:
         raise InputError("none of the photos can be read", path=project.root / "photos")
+    stems = [p.stem for p in readable]
+    shared = sorted({s for s in stems if stems.count(s) > 1})
+    if shared and "mvstex" in cfg.formats:  # said now, not after the whole registration
+        say(f"photos sharing a file stem ({', '.join(p.name for p in readable if p.stem in shared)}): the mvstex "
+            "export (<stem>.cam beside <stem>.jpg) will not be written; rename them to have it")
     manual, manual_labels, manual_digests = _manual_control_points(project, photos, readable, say)
 
     _scan_cache: dict = {}
