@@ -188,6 +188,36 @@ def test_colmap_images_txt_cut_off_is_refused(tmp_path, caplog):
     assert "declares 1 images, the file holds 2" in caplog.text
 
 
+def test_colmap_images_txt_points2d_lines_are_checked(tmp_path):
+    """images.txt's POINTS2D lines were skipped unread: a file cut inside one (or with a malformed one, or cut
+    before the last image's) read without complaint. Each is checked (X Y POINT3D_ID triplets) and the total
+    is held to the header's mean observations per image."""
+    rng = np.random.default_rng(3)
+    cams = _random_cameras(5, n=2)
+    X = rng.normal(size=(50, 3)) + [0, 0, 5]
+    obs = [(np.arange(50), rng.uniform(0, 300, (50, 2))) for _ in cams]
+    colmap.write_colmap(tmp_path, cams, points3d=X, observations=obs)
+    path = tmp_path / "images.txt"
+    text = path.read_text()
+    lines = text.splitlines(keepends=True)
+    first = next(i for i, ln in enumerate(lines) if not ln.startswith("#"))
+    pts = lines[first + 1].split()
+    for bad, want in ((" ".join(pts[:-1]), "not a multiple of 3"),  # cut inside a triplet
+                      (" ".join(pts[:-3] + ["1.5", "2.5", "x"]), "malformed")):
+        path.write_text("".join(lines[:first + 1]) + bad + "\n" + "".join(lines[first + 2:]))
+        with pytest.raises(InputError) as ei:
+            colmap.read_colmap(tmp_path)
+        msg = str(ei.value)
+        assert str(path) in msg and ei.value.field == "POINTS2D" and f"line {first + 2}:" in msg and want in msg
+    path.write_text("".join(lines[:first + 3]))  # cut after the second image line: its POINTS2D line is lost
+    with pytest.raises(InputError) as ei:
+        colmap.read_colmap(tmp_path)
+    assert str(path) in str(ei.value) and ei.value.field == "mean observations per image"
+    assert "hold 50" in str(ei.value) and "truncated" in str(ei.value)
+    path.write_text(text)
+    assert len(colmap.read_colmap(tmp_path)) == 2
+
+
 def test_colmap_names_and_stale_files(tmp_path):
     cams = [c.copy(name=f"photo {i}.jpg") for i, c in enumerate(_random_cameras(6, n=2))]
     with pytest.raises(InputError, match="whitespace"):

@@ -461,14 +461,20 @@ def _read_images_txt(path: Path) -> dict:
     images = {}
     lines = read_text_file(path, "COLMAP images.txt").splitlines()
     declared = None  # COLMAP's header comment "# Number of images: N, mean observations per image: M"
+    mean_obs = None
+    n_obs = 0  # observations read (POINTS2D entries with a 3D point: POINT3D_ID ≠ -1, what COLMAP's mean counts)
     i = 0
     while i < len(lines):
         ln = lines[i].strip()
         i += 1
         if ln.startswith("#"):
-            m = re.match(r"#\s*Number of images:\s*(\d+)", ln)
+            m = re.match(r"#\s*Number of images:\s*(\d+)(?:\s*,\s*mean observations per image:\s*([0-9.eE+-]+))?", ln)
             if m and declared is None:
                 declared = int(m.group(1))
+                try:
+                    mean_obs = None if m.group(2) is None else float(m.group(2))
+                except ValueError:
+                    mean_obs = None
             continue
         if not ln:
             continue
@@ -485,14 +491,41 @@ def _read_images_txt(path: Path) -> dict:
         if len(q) != 4 or len(t) != 3 or not np.isfinite(q + t).all() or np.linalg.norm(q) == 0:
             raise InputError(f"line {i}: bad pose of image {iid}", path=path, field="IMAGE")
         images[iid] = (q, t, cid, name)
-        i += 1  # the POINTS2D line (possibly empty) follows every image line
+        if i < len(lines):  # the POINTS2D line (possibly empty) follows every image line; the last may be absent
+            n_obs += _count_points2d(lines[i], path, i + 1, iid)
+        i += 1
     if declared is not None and len(images) < declared:
         raise InputError(f"the header declares {declared} images, the file holds {len(images)}; the file is "
                          "truncated (or the header comment is stale: correct it)", path=path, field="Number of images")
+    if mean_obs is not None and declared:
+        want = mean_obs * declared
+        if n_obs < want - max(0.5, 1e-5 * want):
+            raise InputError(f"the header declares {mean_obs:g} observations per image ({round(want)} in all), the "
+                             f"POINTS2D lines hold {n_obs}; the file is truncated (or the header comment is stale: "
+                             "correct it)", path=path, field="mean observations per image")
     if declared is not None and len(images) > declared:
         log.warning("%s: the header declares %d images, the file holds %d (a stale header comment?); reading all",
                     path, declared, len(images))
     return images
+
+
+def _count_points2d(line: str, path: Path, ln_no: int, iid: int) -> int:
+    """Check an images.txt POINTS2D line (``X Y POINT3D_ID`` triplets, ID -1 for none); the number of entries with
+    a 3D point. The readers' callers use no observations, so they are checked, not kept."""
+    tok = line.split()
+    if len(tok) % 3:
+        raise InputError(f"line {ln_no}: the POINTS2D line of image {iid} has {len(tok)} values, not a multiple of 3 "
+                         "(X Y POINT3D_ID triplets); the line is cut off or malformed", path=path, field="POINTS2D")
+    try:
+        xy = np.array([float(v) for j, v in enumerate(tok) if j % 3 != 2])
+        ids = np.array([int(v) for v in tok[2::3]], dtype=np.int64)
+    except ValueError as e:
+        raise InputError(f"line {ln_no}: the POINTS2D line of image {iid} is malformed ({e}; expected X Y POINT3D_ID "
+                         "triplets: two numbers and an integer id, -1 for none)", path=path, field="POINTS2D") from None
+    if not np.isfinite(xy).all():
+        raise InputError(f"line {ln_no}: the POINTS2D line of image {iid} has non-finite pixel coordinates", path=path,
+                         field="POINTS2D")
+    return int((ids != -1).sum())
 
 
 def _read_bytes(path: Path) -> bytes:
