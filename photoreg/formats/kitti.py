@@ -3,7 +3,9 @@
 * ``read_velodyne(path)``: a ``.bin`` file of float32 records ``(x, y, z, reflectance)`` in the
   Velodyne frame (metres, x forward, z up; reflectance in [0, 1]) → :class:`~photoreg.scan.Scan`
   with ``intensity`` = reflectance, ``intensity_range = (0, 1)`` and the sensor at the origin
-  (``station`` = identity). The points keep the Velodyne frame as the world frame.
+  (``station`` = identity). The points keep the Velodyne frame as the world frame. Records with
+  non-finite coordinates are kept here and dropped (and counted) by :func:`photoreg.formats.load_scans`, as in
+  every scan format; the grid is made from the finite ones.
   KITTI stores the points laser by laser, each a sweep of increasing azimuth; with ``grid=True``
   (default) the sweeps (split where the azimuth wraps from +π to −π) become rows ordered by their
   median elevation (row 0 highest) and the azimuth becomes the column
@@ -22,6 +24,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -48,14 +51,17 @@ def read_velodyne(path, grid: bool = True) -> Scan:
         raise InputError(f"file size {size} bytes is not a multiple of 16 (float32 x, y, z, reflectance "
                          "records); not a KITTI Velodyne .bin file", path=path)
     data = np.fromfile(path, dtype="<f4").reshape(-1, 4)
-    if not np.isfinite(data[:, :3]).all():
-        n_bad = int((~np.isfinite(data[:, :3]).all(axis=1)).sum())
-        raise InputError(f"{n_bad} records have non-finite coordinates; not a valid Velodyne scan", path=path,
-                         field="xyz")
-    xyz = data[:, :3].astype(np.float64)
-    g = _sweep_grid(xyz) if grid else None
-    return Scan(xyz, data[:, 3].copy(), grid=None if g is None else g[0], grid_shape=None if g is None else g[1],
-                station=np.eye(4), source=str(path), name=path.stem, intensity_range=(0.0, 1.0))
+    scan = Scan(data[:, :3].astype(np.float64), data[:, 3].copy(), station=np.eye(4), source=str(path),
+                name=path.stem, intensity_range=(0.0, 1.0))
+    if not grid:
+        return scan  # non-finite records are dropped and counted by load_scans, as for every format
+    ok = np.isfinite(scan.xyz).all(axis=1)
+    g = _sweep_grid(scan.xyz[ok]) if ok.any() else None
+    if g is None:
+        return scan
+    full = np.zeros((len(scan), 2), np.int64)  # a non-finite record (dropped by load_scans) has no cell: (0, 0)
+    full[ok] = g[0]
+    return dataclasses.replace(scan, grid=full, grid_shape=g[1])
 
 
 def _sweep_grid(xyz: np.ndarray):
