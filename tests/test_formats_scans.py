@@ -637,3 +637,54 @@ def test_non_finite_points_are_dropped_and_counted_in_every_format(tmp_path, cap
         assert len(s) == kept and np.isfinite(s.xyz).all() and np.isfinite(s.bounds()).all(), path.name
         assert f"{path.name}: dropping {dropped} of {kept + dropped} point(s) with non-finite" in caplog.text
     assert load_scan(ptx).grid.tolist() == [[0, 0]]  # the grid index of a kept point is its place in the file
+
+
+def _velodyne_records(n_lasers: int = 3, n_az: int = 200) -> np.ndarray:
+    """float32 (x, y, z, reflectance) records laser by laser, each a sweep of increasing azimuth (as KITTI's)."""
+    az = np.linspace(-np.pi + 0.01, np.pi - 0.01, n_az)
+    rec = []
+    for k in range(n_lasers):
+        el = 0.05 - 0.02 * k
+        rec.append(np.column_stack([10 * np.cos(az), 10 * np.sin(az), np.full(n_az, 10 * np.tan(el)),
+                                    np.full(n_az, 0.5)]))
+    return np.concatenate(rec).astype("<f4")
+
+
+def test_kitti_non_finite_records_are_dropped_and_counted_like_every_format(tmp_path, caplog):
+    """A KITTI .bin with NaN / inf records was refused outright, while every other scan reader drops such
+    points and counts them (load_scans); the grid is made from the finite records."""
+    rec = _velodyne_records()
+    (tmp_path / "clean.bin").write_bytes(rec.tobytes())
+    bad = rec.copy()
+    bad[[5, 250, 401], 0] = [np.nan, np.inf, np.nan]
+    (tmp_path / "nan.bin").write_bytes(bad.tobytes())
+    clean = load_scan(tmp_path / "clean.bin")
+    with caplog.at_level(logging.WARNING):
+        s = load_scan(tmp_path / "nan.bin")
+    assert "nan.bin: dropping 3 of 600 point(s) with non-finite" in caplog.text
+    assert len(s) == 597 and np.isfinite(s.xyz).all()
+    keep = np.ones(600, bool)
+    keep[[5, 250, 401]] = False
+    assert clean.grid_shape == s.grid_shape == (3, clean.grid_shape[1])
+    assert np.array_equal(s.grid, clean.grid[keep]) and np.allclose(s.xyz, clean.xyz[keep])
+
+
+def test_a_scan_whose_points_are_all_non_finite_is_refused(tmp_path, caplog):
+    """A file whose every point is NaN read as an empty scan (info showed 0 points, exit 0; later steps failed
+    with less clear messages): it is an InputError naming the file. A file with no points is unchanged."""
+    from plyfile import PlyData, PlyElement
+
+    v = np.full(5, np.nan, dtype=[("x", "f8"), ("y", "f8"), ("z", "f8")])
+    PlyData([PlyElement.describe(v, "vertex")]).write(str(tmp_path / "allnan.ply"))
+    rec = _velodyne_records(2, 20)
+    rec[:, 2] = np.nan
+    (tmp_path / "allnan.bin").write_bytes(rec.tobytes())
+    (tmp_path / "allnan.xyz").write_text("nan 1 2\n1 inf 2\n")
+    for path, n in ((tmp_path / "allnan.ply", 5), (tmp_path / "allnan.bin", 40), (tmp_path / "allnan.xyz", 2)):
+        for load in (load_scan, load_scans):
+            with pytest.raises(InputError) as ei:
+                load(path)
+            assert str(path) in str(ei.value) and ei.value.field == "xyz", path.name
+            assert f"all {n} points have non-finite" in str(ei.value)
+    PlyData([PlyElement.describe(np.zeros(0, dtype=v.dtype), "vertex")]).write(str(tmp_path / "zero.ply"))
+    assert len(load_scan(tmp_path / "zero.ply")) == 0

@@ -257,8 +257,17 @@ def load_scans(path) -> list[Scan]:
 
     Points with non-finite coordinates are dropped here, for every format, with a warning that counts them
     (:meth:`Scan.finite`); a reader drops only what its format marks as missing (PTX ``0 0 0``, E57's
-    invalid state)."""
-    return [s.finite() for s in _read_scans(Path(path))]
+    invalid state). A file whose points are all non-finite raises :class:`InputError` (a file without points keeps
+    its format's own message, or reads as an empty scan)."""
+    import numpy as np
+
+    path = Path(path)
+    scans = _read_scans(path)
+    n = sum(len(s) for s in scans)
+    if n and not any(np.isfinite(s.xyz).all(axis=1).any() for s in scans):
+        raise InputError(f"all {n} points have non-finite (NaN or infinite) coordinates; the file has no usable "
+                         "point (was it exported with invalid points kept as NaN only?)", path=path, field="xyz")
+    return [s.finite() for s in scans]
 
 
 def _read_scans(path: Path) -> list[Scan]:
