@@ -10,6 +10,7 @@ indices into ``uvs``, ``face_material`` int (F,) indices into ``textures`` (one 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+
+log = logging.getLogger(__name__)
 
 __all__ = ["Mesh", "read_mesh", "write_mesh"]
 
@@ -278,7 +281,8 @@ def _read_obj(path: Path) -> Mesh:
     v, vt, vn, faces, fuv, fmat = [], [], [], [], [], []
     materials: dict[str, int] = {}
     textures: list = []
-    mtl_maps: dict[str, str] = {}
+    mtl_maps: dict[str, tuple[Path, int, str]] = {}
+    lost_textures = False
     current = -1
     base = path.parent
     try:
@@ -310,7 +314,9 @@ def _read_obj(path: Path) -> Mesh:
                     fuv.append((ti[0], ti[k], ti[k + 1]))
                     fmat.append(current)
             elif tag == "mtllib":
-                mtl_maps.update(_read_mtl(base / " ".join(parts[1:])))
+                maps = _read_mtl(base / " ".join(parts[1:]), path, ln)
+                lost_textures |= maps is None
+                mtl_maps.update(maps or {})
             elif tag == "usemtl":
                 name = " ".join(parts[1:])
                 if name not in materials:
@@ -318,7 +324,8 @@ def _read_obj(path: Path) -> Mesh:
                     tex = mtl_maps.get(name)
                     img = None
                     if tex is not None:
-                        img = cv2.imread(str(base / tex), cv2.IMREAD_UNCHANGED)
+                        img = _read_texture(tex, name, base)
+                        lost_textures |= img is None
                         if img is not None and img.ndim == 3:
                             img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB if img.shape[2] == 3 else cv2.COLOR_BGRA2RGBA)
                     textures.append(img)
@@ -334,23 +341,46 @@ def _read_obj(path: Path) -> Mesh:
         uvs = np.asarray(vt, dtype=np.float64)
         face_uvs = fuv_a
     fm = np.asarray(fmat, dtype=np.int64) if materials else None
+    if lost_textures:  # a page missing from the list would give its faces another material's colours
+        log.warning("%s: read without its textures (a material library or texture image is missing or unreadable, "
+                    "see above)", path)
+        textures = []
     return Mesh(np.asarray(v, dtype=np.float64), faces_a, uvs=uvs, face_uvs=face_uvs, face_material=fm,
                 textures=textures, source=str(path))
 
 
-def _read_mtl(path: Path) -> dict[str, str]:
-    out: dict[str, str] = {}
-    if not path.is_file():
-        return out
+def _read_texture(tex: tuple[Path, int, str], material: str, base: Path):
+    """The image a material's ``map_Kd`` names, or None (with a warning naming the MTL, its line, the material and
+    the image) when it is missing or unreadable: the mesh is then read without textures, its geometry is usable."""
+    from .formats import read_image
+
+    mtl, ln, image = tex
+    try:
+        return read_image(base / image, "texture image")
+    except InputError as e:
+        log.warning("%s: line %d: map_Kd of material %r: %s", mtl, ln, material, e)
+        return None
+
+
+def _read_mtl(path: Path, obj: Path, obj_line: int) -> dict[str, tuple[Path, int, str]] | None:
+    """material → (MTL file, line, image named by its ``map_Kd``); None, with a warning, when the MTL is missing
+    or unreadable (the mesh is read without its textures)."""
+    out: dict[str, tuple[Path, int, str]] = {}
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except OSError as e:
+        log.warning("%s: line %d: mtllib %s: %s", obj, obj_line, path,
+                    "not found" if isinstance(e, FileNotFoundError) else (e.strerror or e))
+        return None
     name = None
-    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+    for ln, line in enumerate(text.splitlines(), 1):
         parts = line.split()
         if not parts:
             continue
         if parts[0] == "newmtl":
             name = " ".join(parts[1:])
         elif parts[0] == "map_Kd" and name is not None:
-            out[name] = parts[-1]
+            out[name] = (path, ln, parts[-1])
     return out
 
 

@@ -52,6 +52,42 @@ def test_obj_round_trip_with_texture_pages(tmp_path):
     assert np.array_equal(r.textures[0], m.textures[0]) and np.array_equal(r.textures[1], m.textures[1])
 
 
+def test_obj_missing_or_damaged_texture_is_a_warning_and_the_mesh_reads_without_textures(tmp_path, caplog):
+    """A texture image named by the MTL that was missing or unreadable became a None page, silently (a truncated
+    PNG decoded half grey). Now each is a warning naming the MTL, its line, the material and the image, and the
+    mesh is read with its geometry and UVs but no textures (the commands that read meshes use the geometry)."""
+    import logging
+
+    rng = np.random.default_rng(2)
+    m = _mesh(rng)
+    m.uvs = rng.uniform(0, 1, (3 * m.n_faces, 2))
+    m.face_uvs = np.arange(3 * m.n_faces).reshape(-1, 3)
+    m.face_material = rng.integers(0, 2, m.n_faces)
+    m.textures = [rng.integers(0, 256, (16, 32, 3), dtype=np.uint8), rng.integers(0, 256, (8, 8, 3), dtype=np.uint8)]
+    p = tmp_path / "model.obj"
+    write_mesh(p, m)
+    mtl = tmp_path / "model.mtl"
+    lines = mtl.read_text().splitlines()
+    pages = [ln.split()[-1] for ln in lines if ln.startswith("map_Kd")]
+    map_line = next(i for i, ln in enumerate(lines, 1) if ln.startswith("map_Kd") and ln.endswith(pages[1]))
+    png = tmp_path / pages[1]
+    data = png.read_bytes()
+    for damage, why in ((lambda: png.unlink(), "not found"), (lambda: png.write_bytes(data[:-20]), "truncated")):
+        png.write_bytes(data)
+        damage()
+        caplog.clear()
+        with caplog.at_level(logging.WARNING):
+            r = read_mesh(p)
+        assert r.textures == [] and np.array_equal(r.vertices, m.vertices) and r.uvs is not None
+        assert f"{mtl}: line {map_line}: map_Kd of material" in caplog.text and str(png) in caplog.text
+        assert why in caplog.text and "read without its textures" in caplog.text
+    mtl.unlink()
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        assert read_mesh(p).textures == []
+    assert f"{p}: line 2: mtllib {mtl}: not found" in caplog.text and "read without its textures" in caplog.text
+
+
 def test_obj_polygons_are_triangulated(tmp_path):
     p = tmp_path / "quad.obj"
     p.write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3 4\nf -4 -3 -2\n")
