@@ -602,3 +602,33 @@ def test_cli_wall_input_errors(tmp_path, capsys):
     assert "no mosaic pixel" in capsys.readouterr().err
     assert main(["wall", str(tmp_path), "--no-auto"]) == 2
     assert "needs manual control points" in capsys.readouterr().err
+
+
+def test_wall_mosaic_label_map_is_read_by_read_image(tmp_path, caplog):
+    """--mosaic FOLDER: mosaic_labels.png was read by cv2.imread: a truncated one failed as 'labels do not match
+    the mosaic image' (or decoded), with nothing on what was wrong; a missing one was silently one label."""
+    import logging
+
+    from photoreg.commands.wall import load_mosaic
+
+    cv2.imwrite(str(tmp_path / "mosaic.png"), np.full((8, 10, 3), 200, np.uint8))
+    (tmp_path / "mosaic_homographies.json").write_text(json.dumps(
+        {"photos": [{"name": "a.png", "H": np.eye(3).tolist()}, {"name": "b.png", "H": np.eye(3).tolist()}]}))
+    lab_p = tmp_path / "mosaic_labels.png"
+    lab = np.ones((8, 10), np.uint16)
+    lab[:, 5:] = 2
+    cv2.imwrite(str(lab_p), lab)
+    assert np.array_equal(load_mosaic(tmp_path).labels, lab.astype(np.int16) - 1)
+    data = lab_p.read_bytes()
+    lab_p.write_bytes(data[:-20])
+    with pytest.raises(InputError) as ei:
+        load_mosaic(tmp_path)
+    assert str(lab_p) in str(ei.value) and "mosaic label map" in str(ei.value) and "truncated" in str(ei.value)
+    cv2.imwrite(str(lab_p), np.ones((8, 9), np.uint16))
+    with pytest.raises(InputError) as ei:
+        load_mosaic(tmp_path)
+    assert str(lab_p) in str(ei.value) and "9×8" in str(ei.value) and "size 10×8" in str(ei.value)
+    lab_p.unlink()
+    with caplog.at_level(logging.WARNING):
+        assert (load_mosaic(tmp_path).labels == 0).all()
+    assert "no mosaic_labels.png" in caplog.text and "a.png" in caplog.text

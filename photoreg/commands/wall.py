@@ -133,10 +133,15 @@ def load_mosaic(path: Path):
         except (KeyError, ValueError, TypeError) as e:
             raise InputError(f"malformed mosaic homographies: {e}", path=H_p) from None
         if lab_p.is_file():
-            lab = cv2.imread(str(lab_p), cv2.IMREAD_UNCHANGED)
-            if lab is None or lab.shape[:2] != mask.shape:
-                raise InputError("mosaic labels do not match the mosaic image", path=lab_p)
+            lab = read_image(lab_p, "mosaic label map")
+            if lab.ndim != 2 or lab.shape != mask.shape:
+                chan = "" if lab.ndim == 2 else f" with {lab.shape[2]} channels"
+                raise InputError(f"the label map is {lab.shape[1]}×{lab.shape[0]}{chan}; expected a one-channel image "
+                                 f"of the mosaic's size {mask.shape[1]}×{mask.shape[0]}", path=lab_p)
             labels = lab.astype(np.int32).astype(np.int16) - 1
+        else:
+            log.warning("%s: no mosaic_labels.png: every mosaic pixel is taken as the first photo's (%s)", path,
+                        names[0] if names else "?")
     return Mosaic(image=img, mask=mask, labels=labels, homographies=Hs, names=names, cameras=cams,
                   source_cameras=None, gains=gains, reference=ref, bands=0,
                   report={"loaded_from": str(path), "size": [img.shape[1], img.shape[0]], "photos": len(names),
