@@ -57,6 +57,7 @@ import numpy as np
 
 from .camera import Camera
 from .errors import InputError, ReconstructionError
+from .formats import read_image
 from .formats.colmap import PIXEL_SHIFT, camera_from_pycolmap, camera_to_pycolmap, colmap_params
 from .progress import ProgressFn
 
@@ -324,15 +325,6 @@ class _Photo:
         return np.stack([(uv[:, 0] + 0.5) * sx - 0.5, (uv[:, 1] + 0.5) * sy - 0.5], axis=1)
 
 
-def _image_size(path: Path) -> tuple[int, int]:
-    import cv2
-
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise InputError("cannot read the image (missing, or not a format OpenCV reads)", path=path)
-    return int(img.shape[1]), int(img.shape[0])
-
-
 def _sfm_size(w: int, h: int, max_size: int) -> tuple[int, int]:
     """SfM image size with the longer side ≤ ``max_size``, the same scale on both axes where possible.
 
@@ -353,7 +345,6 @@ def _prepare_images(paths: list[Path], image_dir: Path, max_size: int | None, jp
                     progress: ProgressFn | None) -> list[_Photo]:
     import cv2
 
-    from .formats import read_image
 
     image_dir.mkdir(parents=True, exist_ok=True)
     photos = []
@@ -470,7 +461,6 @@ def _thumbnail(path: Path, size: int = 480) -> np.ndarray:
     """Grey image with the longer side at most ``size``."""
     import cv2
 
-    from .formats import read_image
 
     g = read_image(path, "SfM image", cv2.IMREAD_GRAYSCALE)  # the stored pixels, as pycolmap reads them
     s = size / max(g.shape)
@@ -545,7 +535,6 @@ def _photoreg_features(photos: list[_Photo], image_dir: Path, pairs: list[tuple[
     """Match every pair with photoreg.match; merge points into keypoints. Returns (keypoints, matches)."""
     import cv2
 
-    from .formats import read_image
     from .match import MatchConfig, match_images
 
     mcfg = MatchConfig(**{"ransac_threshold": max(1.0, config.verification_max_error / 2), **config.match_options})

@@ -233,6 +233,23 @@ def test_select_pairs_sequential_and_spatial():
         select_pairs(names, "spatial")
 
 
+def test_sfm_refuses_a_truncated_photo_naming_it(tmp_path):
+    """SfM read photos with cv2.imread, which decodes a truncated JPEG into a grey lower part with only an OpenCV
+    warning: it went on to match it. Photos are read by formats.read_image, which names the file and the fault."""
+    import cv2
+
+    rng = np.random.default_rng(0)
+    paths = []
+    for n in ("a.jpg", "b.jpg"):
+        paths.append(tmp_path / n)
+        assert cv2.imwrite(str(paths[-1]), rng.integers(0, 256, (48, 64, 3), dtype=np.uint8))
+    data = paths[1].read_bytes()
+    paths[1].write_bytes(data[: len(data) // 2])
+    with pytest.raises(InputError) as ei:
+        run_sfm(paths, tmp_path / "work", config=SfMConfig(num_threads=1))
+    assert str(paths[1]) in str(ei.value) and "truncated" in str(ei.value)
+
+
 # ============================================================================ similarity
 def _random_sim(rng) -> Sim3:
     return Sim3(float(rng.uniform(0.2, 5.0)), rotation_from_rvec(rng.normal(size=3)), rng.normal(size=3) * 10)
