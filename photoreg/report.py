@@ -8,12 +8,17 @@ residual histogram. Photos that were skipped are listed with the reason.
 from __future__ import annotations
 
 import html
+import logging
 import os
 from pathlib import Path
 
 import numpy as np
 
+from .errors import InputError
+from .formats import read_image
 from .pipeline import Project, write_json_atomic
+
+log = logging.getLogger(__name__)
 
 
 def residual_histogram_png(errors: np.ndarray, path: Path, *, width: int = 360, height: int = 160,
@@ -86,8 +91,6 @@ def write_report(project: Project, report: dict, *, photos_dir: Path, scan_loade
     import cv2
 
     from .camera import Camera
-    from .errors import InputError
-    from .formats import read_image
     from .resection import reprojection_errors
 
     rd = project.report_dir
@@ -104,10 +107,11 @@ def write_report(project: Project, report: dict, *, photos_dir: Path, scan_loade
         if control and name in control:
             uv, X = control[name]
             e = reprojection_errors(cam, uv, X)
-            try:  # the stored pixels, which the cameras refer to (the one reader does not apply an EXIF Orientation)
+            photo = None
+            try:  # the stored pixels, which the cameras refer to (no EXIF Orientation applied)
                 photo = read_image(photos_dir / name, "photo", cv2.IMREAD_COLOR)
-            except InputError:
-                photo = None
+            except InputError as err:  # the overlay is an illustration: the report goes on without it
+                log.warning("%s; the report has no overlay for it", err)
             if photo is not None and len(X):
                 sel = np.linspace(0, len(X) - 1, min(len(X), 1500)).astype(int)
                 ov = f"overlays/{key}.png"

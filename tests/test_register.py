@@ -391,6 +391,32 @@ def test_one_photo_with_manual_points_carries_the_whole_model(unlike_grotto, tmp
     assert ev["median"]["rotation_deg"] < 0.15 and ev["median"]["centre_m"] < 0.01, ev["median"]
 
 
+def test_report_overlay_of_an_unreadable_photo_is_a_warning(tmp_path, caplog):
+    """The report read photos for its overlays with cv2.imread: a missing one was skipped silently and a
+    truncated JPEG drawn half grey. Photos go through formats.read_image; an unreadable one is a warning naming
+    it, and the report is still written (the overlay is an illustration)."""
+    import logging
+
+    import cv2
+
+    from photoreg.pipeline import Project
+    from photoreg.report import write_report
+
+    cam = Camera(64, 48, 60.0, 60.0, 31.5, 23.5, name="a.jpg")
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    assert cv2.imwrite(str(photos / "a.jpg"), np.full((48, 64, 3), 128, np.uint8))
+    data = (photos / "a.jpg").read_bytes()
+    (photos / "a.jpg").write_bytes(data[: len(data) // 2])
+    X = np.array([[0.0, 0.0, 5.0], [0.5, 0.2, 5.0], [-0.3, 0.1, 4.0]])
+    control = {"a.jpg": (cam.project(X), X)}
+    report = {"cameras": {"a.jpg": cam.to_dict()}, "per_image": {"a.jpg": {}}, "photos": 1}
+    with caplog.at_level(logging.WARNING):
+        out = write_report(Project(tmp_path), report, photos_dir=photos, control=control)
+    assert out.is_file() and not (tmp_path / "report" / "overlays" / "a.png").exists()
+    assert f"{photos / 'a.jpg'}: photo: the JPEG is truncated" in caplog.text and "no overlay" in caplog.text
+
+
 def test_report_files_of_photos_sharing_a_stem_do_not_overwrite_each_other(tmp_path):
     """IMG_1.jpg and IMG_1.png are two photos of one project: the report drew both onto overlays/IMG_1.png (and
     residuals/IMG_1.png), both rows showing the last. They now get a file each, named by the whole name."""
