@@ -348,6 +348,31 @@ def test_kitti_bad_files(tmp_path):
         read_calib(tmp_path / "c.txt", image_size=(100, 100))
 
 
+def test_kitti_calib_image_size_from_an_unreadable_image_is_a_warning(tmp_path, caplog):
+    """read_calib takes the image size from image_2/<frame>.png; an empty or damaged one was skipped silently
+    (cv2.imread gave None) and the usual 1242×375 used. It is read through image_size / read_image: a warning
+    names the image and what is wrong; a missing one is a warning too."""
+    import logging
+
+    from photoreg.formats.kitti import read_calib
+
+    (tmp_path / "calib").mkdir()
+    (tmp_path / "image_2").mkdir()
+    calib = tmp_path / "calib" / "000007.txt"
+    calib.write_text("P2: 700 0 600 0 0 700 180 0 0 0 1 0\nR0_rect: 1 0 0 0 1 0 0 0 1\n"
+                     "Tr_velo_to_cam: 0 -1 0 0 0 0 -1 0 1 0 0 0\n")
+    img = tmp_path / "image_2" / "000007.png"
+    cv2.imwrite(str(img), np.zeros((50, 100, 3), np.uint8))
+    assert read_calib(calib).size == (100, 50)
+    for damage, why in ((lambda: img.write_bytes(b""), "empty"), (lambda: img.write_bytes(b"not a png"), "decode"),
+                        (lambda: img.unlink(), "no ")):
+        damage()
+        caplog.clear()
+        with caplog.at_level(logging.WARNING):
+            assert read_calib(calib).size == (1242, 375)
+        assert str(img) in caplog.text and why in caplog.text and "1242×375" in caplog.text
+
+
 # ----------------------------------------------------------------------------- occlusion, precision, colour
 def test_sparse_near_plate_hides_far_wall():
     """Poisson-sampled near plate (≈ 7 px between points) over a dense far wall: no bleed-through."""

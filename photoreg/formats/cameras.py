@@ -120,11 +120,9 @@ def image_size(path) -> tuple[int, int]:
         pass
     except Exception:  # noqa: BLE001 - fall back to OpenCV for formats Pillow lacks
         pass
-    import cv2
+    from . import read_image  # names the file and what is wrong with it (missing, empty, truncated, not an image)
 
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise InputError("cannot read the image to find its size", path=path)
+    img = read_image(path, "image (to find its size)")
     return int(img.shape[1]), int(img.shape[0])
 
 

@@ -25,6 +25,7 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +35,8 @@ from ..errors import InputError
 from ..scan import Scan
 
 __all__ = ["read_velodyne", "read_calib", "read_calib_matrices"]
+
+log = logging.getLogger(__name__)
 
 #: the usual size of KITTI colour images (it varies slightly between drives)
 KITTI_IMAGE_SIZE = (1242, 375)
@@ -142,12 +145,18 @@ def read_calib(path, image_size=None, *, camera: str = "P2", name: str = "") -> 
 
 
 def _image_size_near(calib_path: Path):
-    img = calib_path.parent.parent / "image_2" / (calib_path.stem + ".png")
-    if not img.is_file():
-        return None
-    import cv2
+    """The size of the frame's ``image_2`` photo, or None (with a warning: the usual size is used) when there is
+    none or it cannot be read."""
+    from .cameras import image_size
 
-    im = cv2.imread(str(img), cv2.IMREAD_UNCHANGED)
-    if im is None:
+    img = calib_path.parent.parent / "image_2" / (calib_path.stem + ".png")
+    w, h = KITTI_IMAGE_SIZE
+    if not img.is_file():
+        log.warning("%s: no %s to take the image size from; assuming KITTI's usual %d×%d (give the image size to "
+                    "be sure)", calib_path, img, w, h)
         return None
-    return im.shape[1], im.shape[0]
+    try:
+        return image_size(img)
+    except InputError as e:
+        log.warning("%s; assuming KITTI's usual image size %d×%d for %s", e, w, h, calib_path)
+        return None
