@@ -380,8 +380,33 @@ def _read_mtl(path: Path, obj: Path, obj_line: int) -> dict[str, tuple[Path, int
         if parts[0] == "newmtl":
             name = " ".join(parts[1:])
         elif parts[0] == "map_Kd" and name is not None:
-            out[name] = (path, ln, parts[-1])
+            out[name] = (path, ln, _map_file(line.strip()[len("map_Kd"):]))
     return out
+
+
+#: MTL texture-map options and how many arguments they take (-o/-s/-t take 1 to 3 numbers)
+_MAP_OPTIONS = {"-blendu": 1, "-blendv": 1, "-bm": 1, "-boost": 1, "-cc": 1, "-clamp": 1, "-imfchan": 1,
+                "-mm": 2, "-texres": 1, "-type": 1, "-o": 3, "-s": 3, "-t": 3}
+
+
+def _map_file(rest: str) -> str:
+    """The file name of a ``map_Kd`` statement after its options (``-s 1 1 1 -o 0 0 0 my texture.png`` gives
+    ``my texture.png``: names with spaces are kept whole)."""
+    tok = rest.split()
+    i = 0
+    while i < len(tok) and tok[i] in _MAP_OPTIONS:
+        n = _MAP_OPTIONS[tok[i]]
+        i += 1
+        for _ in range(n):
+            if i >= len(tok) - 1:
+                break
+            if n == 3:  # up to three numbers
+                try:
+                    float(tok[i])
+                except ValueError:
+                    break
+            i += 1
+    return " ".join(tok[i:])
 
 
 def _write_obj(path: Path, mesh: Mesh, texture_name: str | None) -> None:

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from photoreg.config import from_dict, load_toml
-from photoreg.errors import ConfigError
+from photoreg.errors import ConfigError, InputError
 
 
 @dataclass
@@ -296,6 +296,25 @@ def test_configs_shipped_are_valid_and_default_toml_holds_the_defaults():
         for key, value in values.items():
             d = getattr(defaults, key)
             assert (list(d) if isinstance(d, tuple) else d) == value, (table, key, value, d)
+
+
+def test_photos_in_sub_folders_are_named_not_silently_passed_over(tmp_path, caplog):
+    """A user who sorted photos into photos/day1/ got them left out without a word (only photos/ is read)."""
+    import logging
+
+    import cv2
+    import numpy as np
+
+    from photoreg.pipeline import Project
+
+    (tmp_path / "photos" / "day1").mkdir(parents=True)
+    cv2.imwrite(str(tmp_path / "photos" / "day1" / "IMG_2.jpg"), np.zeros((8, 8, 3), np.uint8))
+    with pytest.raises(InputError, match="sub-folders day1 hold some"):
+        Project(tmp_path).photos()
+    cv2.imwrite(str(tmp_path / "photos" / "IMG_1.jpg"), np.zeros((8, 8, 3), np.uint8))
+    with caplog.at_level(logging.WARNING):
+        assert [p.name for p in Project(tmp_path).photos()] == ["IMG_1.jpg"]
+    assert "photos in the sub-folder(s) day1 are not used" in caplog.text
 
 
 def test_cli_info_reads_camera_folders_and_glb(tmp_path):

@@ -88,6 +88,27 @@ def test_obj_missing_or_damaged_texture_is_a_warning_and_the_mesh_reads_without_
     assert f"{p}: line 2: mtllib {mtl}: not found" in caplog.text and "read without its textures" in caplog.text
 
 
+def test_obj_texture_names_with_spaces_and_map_options(tmp_path):
+    """``map_Kd`` took its last token as the file: 'my texture.png' (and a name after options such as
+    '-s 1 1 1') lost its first part and the page was missing. The options are skipped and the rest is the name."""
+    rng = np.random.default_rng(3)
+    m = _mesh(rng)
+    m.uvs = rng.uniform(0, 1, (3 * m.n_faces, 2))
+    m.face_uvs = np.arange(3 * m.n_faces).reshape(-1, 3)
+    m.face_material = np.zeros(m.n_faces, np.int64)
+    page = rng.integers(0, 256, (16, 32, 3), dtype=np.uint8)
+    m.textures = [page]
+    p = tmp_path / "model.obj"
+    write_mesh(p, m)
+    mtl = tmp_path / "model.mtl"
+    old = next(ln.split()[-1] for ln in mtl.read_text().splitlines() if ln.startswith("map_Kd"))
+    (tmp_path / old).rename(tmp_path / "my texture page.png")
+    mtl.write_text("\n".join(("map_Kd -s 1 1 1 -o 0 0 0 my texture page.png" if ln.startswith("map_Kd") else ln)
+                             for ln in mtl.read_text().splitlines()) + "\n")
+    r = read_mesh(p)
+    assert len(r.textures) == 1 and np.array_equal(r.textures[0], page)
+
+
 def test_obj_polygons_are_triangulated(tmp_path):
     p = tmp_path / "quad.obj"
     p.write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3 4\nf -4 -3 -2\n")

@@ -264,7 +264,7 @@ def run(args) -> int:
     images = []
     for p in photos if mosaic is None else []:
         images.append(read_image(p, "photo", cv2.IMREAD_COLOR))
-    scan = load_scan(proj.scan_path()).finite()
+    scan = load_scan(proj.scan_path())  # non-finite points dropped (and counted) by the reader
     mesh = read_mesh(mesh_p)
     t0 = time.perf_counter()
     res = process_wall(images, scan, mesh, names=names, intrinsics=intr, manual=manual, config=cfg,

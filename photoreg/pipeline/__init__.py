@@ -112,8 +112,15 @@ class Project:
             raise InputError("project has no photos/ folder; put the photographs there", path=self.root,
                              field="photos")
         out = sorted(p for p in d.iterdir() if p.suffix.lower() in PHOTO_SUFFIXES and not p.name.startswith("."))
+        nested = sorted(q for q in d.iterdir() if q.is_dir() and not q.name.startswith(".")
+                        and any(f.suffix.lower() in PHOTO_SUFFIXES for f in q.rglob("*")))
+        if nested:  # not used: said, since a user who sorted photos into folders would otherwise miss them
+            log.warning("%s: photos in the sub-folder(s) %s are not used (only photos/ itself is read); move them up "
+                        "into photos/ to register them", d, ", ".join(q.name for q in nested))
         if not out:
-            raise InputError(f"no photos (expected one of {sorted(PHOTO_SUFFIXES)})", path=d, field="photos")
+            raise InputError(f"no photos (expected one of {sorted(PHOTO_SUFFIXES)})"
+                             + (f"; sub-folders {', '.join(q.name for q in nested)} hold some: photos/ itself is read"
+                                if nested else ""), path=d, field="photos")
         return out
 
     def scan_path(self) -> Path:
