@@ -16,6 +16,16 @@ def _mesh(rng, n=50, offset=(4.5e5, 5.3e6, 312.0)):
                 attributes={"intensity": rng.uniform(0, 1, n)})
 
 
+def _textured(rng, pages=((16, 32), (8, 8))):
+    """A mesh with one UV triple per face corner and texture pages of the given sizes (faces spread over them)."""
+    m = _mesh(rng)
+    m.uvs = rng.uniform(0, 1, (3 * m.n_faces, 2))
+    m.face_uvs = np.arange(3 * m.n_faces).reshape(-1, 3)
+    m.face_material = rng.integers(0, len(pages), m.n_faces)
+    m.textures = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for h, w in pages]
+    return m
+
+
 @pytest.mark.parametrize("binary", [True, False])
 def test_ply_round_trip_keeps_float64_and_attributes(tmp_path, binary):
     rng = np.random.default_rng(0)
@@ -33,11 +43,7 @@ def test_ply_round_trip_keeps_float64_and_attributes(tmp_path, binary):
 
 def test_obj_round_trip_with_texture_pages(tmp_path):
     rng = np.random.default_rng(1)
-    m = _mesh(rng)
-    m.uvs = rng.uniform(0, 1, (3 * m.n_faces, 2))
-    m.face_uvs = np.arange(3 * m.n_faces).reshape(-1, 3)
-    m.face_material = rng.integers(0, 2, m.n_faces)
-    m.textures = [rng.integers(0, 256, (16, 32, 3), dtype=np.uint8), rng.integers(0, 256, (8, 8, 3), dtype=np.uint8)]
+    m = _textured(rng)
     p = tmp_path / "tex" / "model.obj"
     write_mesh(p, m)
     assert (tmp_path / "tex" / "model.mtl").is_file()
@@ -59,11 +65,7 @@ def test_obj_missing_or_damaged_texture_is_a_warning_and_the_mesh_reads_without_
     import logging
 
     rng = np.random.default_rng(2)
-    m = _mesh(rng)
-    m.uvs = rng.uniform(0, 1, (3 * m.n_faces, 2))
-    m.face_uvs = np.arange(3 * m.n_faces).reshape(-1, 3)
-    m.face_material = rng.integers(0, 2, m.n_faces)
-    m.textures = [rng.integers(0, 256, (16, 32, 3), dtype=np.uint8), rng.integers(0, 256, (8, 8, 3), dtype=np.uint8)]
+    m = _textured(rng)
     p = tmp_path / "model.obj"
     write_mesh(p, m)
     mtl = tmp_path / "model.mtl"
@@ -92,12 +94,8 @@ def test_obj_texture_names_with_spaces_and_map_options(tmp_path):
     """``map_Kd`` took its last token as the file: 'my texture.png' (and a name after options such as
     '-s 1 1 1') lost its first part and the page was missing. The options are skipped and the rest is the name."""
     rng = np.random.default_rng(3)
-    m = _mesh(rng)
-    m.uvs = rng.uniform(0, 1, (3 * m.n_faces, 2))
-    m.face_uvs = np.arange(3 * m.n_faces).reshape(-1, 3)
-    m.face_material = np.zeros(m.n_faces, np.int64)
-    page = rng.integers(0, 256, (16, 32, 3), dtype=np.uint8)
-    m.textures = [page]
+    m = _textured(rng, pages=((16, 32),))
+    page = m.textures[0]
     p = tmp_path / "model.obj"
     write_mesh(p, m)
     mtl = tmp_path / "model.mtl"
