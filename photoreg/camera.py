@@ -405,6 +405,32 @@ class Camera:
         return (src[:, 0].reshape(out.height, out.width).astype(np.float32),
                 src[:, 1].reshape(out.height, out.width).astype(np.float32))
 
+    def border_free(self, camera_out: Camera) -> Camera:
+        """``camera_out`` (distortion-free) with its focal lengths scaled, principal point and size kept, so that
+        every pixel of an image undistorted into it samples inside this camera's photo: no black borders or
+        corners (what COLMAP's undistorter does with no blank pixels). The smallest such scale, so the widest view:
+        above 1 for pincushion distortion (k1 > 0: zoomed in), below 1 for barrel (the periphery kept)."""
+        out = camera_out
+        n = 96
+        xs, ys = np.linspace(0.0, out.width - 1.0, n), np.linspace(0.0, out.height - 1.0, n)
+        border = np.concatenate([np.stack([xs, np.zeros(n)], 1), np.stack([xs, np.full(n, out.height - 1.0)], 1),
+                                 np.stack([np.zeros(n), ys], 1), np.stack([np.full(n, out.width - 1.0), ys], 1)])
+        off = border - [out.cx, out.cy]
+
+        def inside(s: float) -> bool:
+            with np.errstate(all="ignore"):
+                src = self.normalized_to_pixels(off / (np.array([out.fx, out.fy]) * s))
+            return bool(np.isfinite(src).all() and (src[:, 0] >= 0).all() and (src[:, 0] <= self.width - 1).all()
+                        and (src[:, 1] >= 0).all() and (src[:, 1] <= self.height - 1).all())
+
+        lo, hi = 0.25, 4.0
+        if not inside(hi) or inside(lo):  # no scale in range keeps the view inside (or any does): leave it
+            return out
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (lo, mid) if inside(mid) else (mid, hi)
+        return out.copy(fx=out.fx * hi, fy=out.fy * hi)
+
     def undistort_image(self, image, camera_out: Camera | None = None, interpolation=None):
         """Resample ``image`` (taken by this camera) into the distortion-free ``camera_out``."""
         import cv2

@@ -148,6 +148,38 @@ def test_undistort_image_inverts_distort_image():
     assert np.abs(back[inner] - img[inner]).mean() < 0.5
 
 
+@pytest.mark.parametrize("dist", [[-0.2, 0.05, 0, 0, 0], [0.12, 0, 0.002, -0.001, 0], [-0.05, 0, 0, 0, 0]])
+def test_undistorted_exports_have_no_black_border(dist):
+    """The photos resampled for PMVS, mvs-texturing and OpenMVS kept K: with pincushion distortion (k1 > 0) their
+    corners came from outside the photo (7 % black on the grotto), which texturing from them baked into the atlas;
+    with barrel distortion they lost the photo's periphery. The distortion-free camera's focal is scaled to the
+    smallest value with every pixel inside (the widest view without black), and the resampled photo agrees with
+    the original at every scene point's projection."""
+    from photoreg.formats.pmvs import undistorted_camera
+
+    cam = Camera.look_at([0, 0, 0], [0, 0, 5], width=320, height=240, f=300, dist=dist)
+    cam = cam.copy(cx=163.2, cy=117.9)
+    und = undistorted_camera(cam)
+    assert not und.has_distortion and (und.cx, und.cy, und.width, und.height) == (cam.cx, cam.cy, 320, 240)
+    rng = np.random.default_rng(2)
+    img = cv2.GaussianBlur(rng.uniform(50, 255, (240, 320)).astype(np.float32), (0, 0), 2)
+    out = cam.undistort_image(img, und)
+    assert (out < 1).mean() == 0.0  # no black pixel (it was 2-8 % with the same K and barrel distortion)
+    blackened = cam.undistort_image(img, cam.copy(dist=np.zeros(5)))
+    if dist[0] > 0:  # pincushion: the same K's corners come from outside the photo
+        assert (blackened < 1).mean() > 0.005
+    # the smallest scale: 1 % less focal puts some border pixels outside the photo
+    wider = und.copy(fx=und.fx * 0.99, fy=und.fy * 0.99)
+    assert (cam.undistort_image(img, wider) < 1).mean() > 0
+    # geometry: a scene point is where both cameras put it
+    X = np.stack([rng.uniform(-2, 2, 300), rng.uniform(-1.5, 1.5, 300), np.full(300, 5.0)], 1)
+    a, b = cam.project(X), und.project(X)
+    ok = cam.in_image(a) & und.in_image(b) & (b[:, 0] > 2) & (b[:, 1] > 2) & (b[:, 0] < 317) & (b[:, 1] < 237)
+    va = cv2.remap(img, a[ok, 0].astype(np.float32)[None], a[ok, 1].astype(np.float32)[None], cv2.INTER_LINEAR)
+    vb = cv2.remap(out, b[ok, 0].astype(np.float32)[None], b[ok, 1].astype(np.float32)[None], cv2.INTER_LINEAR)
+    assert ok.sum() > 100 and np.abs(va - vb).mean() < 1.0
+
+
 def test_invalid_cameras_raise_input_error():
     with pytest.raises(InputError, match="focal"):
         Camera(100, 100, -1, 1, 0, 0)

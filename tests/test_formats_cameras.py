@@ -426,13 +426,14 @@ def test_kermit_bundler_reader(shared_data):
 
 
 def test_kermit_pmvs_agrees_with_bundler(shared_data):
-    """kermit's PMVS P = −K'[R|t] (Bundle2PMVS) decomposes to the Bundler camera minus its distortion."""
+    """kermit's PMVS P = −K'[R|t] (Bundle2PMVS) decomposes to the Bundler camera minus its distortion (the same K:
+    Bundle2PMVS's convention; photoreg's own exports scale the focal so the resampled photos have no black border)."""
     k = shared_data / "pmvs" / "kermit"
     names = [f"kermit{i:03d}.jpg" for i in range(11)]
     by_name = {c.name: c for c in bundler.read_bundler(k / "bundle.out", image_names=names, image_sizes=(640, 480))}
     pm = pmvs.read_pmvs_cameras(k)  # image size from visualize/, names from image_list.txt
     assert len(pm) == 9 and pm[4].name == "kermit005.jpg" and pm[0].size == (640, 480)
-    worst = _assert_same([pmvs.undistorted_camera(by_name[c.name]) for c in pm], pm, tol=1e-8)
+    worst = _assert_same([by_name[c.name].copy(dist=np.zeros(5)) for c in pm], pm, tol=1e-8)
     assert worst["K"] < 1e-8 and worst["R"] < 1e-10 and worst["t"] < 1e-10
 
 

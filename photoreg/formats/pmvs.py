@@ -52,11 +52,15 @@ _IMAGE_SUFFIXES = (".jpg", ".jpeg", ".ppm", ".png", ".JPG", ".PPM", ".PNG", ".ti
 
 # =========================================================================================== cameras (txt/)
 def undistorted_camera(camera: Camera) -> Camera:
-    """The distortion-free camera PMVS gets for ``camera``: same K, pose and size, no distortion.
+    """The distortion-free camera PMVS (and mvs-texturing, OpenMVS) gets for ``camera``: same pose, size and
+    principal point, no distortion, the focal length scaled so the resampled photo has no black border
+    (:meth:`Camera.border_free`; with the same K, about 7 % of a grotto photo was black corners, which texturing
+    baked into the atlas). A camera without distortion is itself.
 
     Resample the photo into it with ``camera.undistort_image(image, undistorted_camera(camera))``.
     """
-    return camera.copy(dist=np.zeros(5))
+    out = camera.copy(dist=np.zeros(5))
+    return camera.border_free(out) if camera.has_distortion else out
 
 
 def pmvs_projection(camera: Camera) -> np.ndarray:

@@ -965,7 +965,8 @@ def _resampled_cameras(fmt: str, cams: list) -> list | None:
     out = []
     for c in cams:
         f = 0.5 * (c.fx + c.fy)
-        out.append(c.copy(fx=f, fy=f, cx=(c.width - 1) / 2.0, cy=(c.height - 1) / 2.0, dist=np.zeros(5)))
+        out.append(c.border_free(c.copy(fx=f, fy=f, cx=(c.width - 1) / 2.0, cy=(c.height - 1) / 2.0,
+                                        dist=np.zeros(5))))
     return out
 
 
