@@ -257,8 +257,16 @@ def test_obj_and_glb_load_in_trimesh_and_open3d(plane, tmp_path):
     g = trimesh.load(glb, force="mesh", process=False)
     assert len(g.faces) == mesh.n_faces
     assert g.visual.material.baseColorTexture is not None
-    # the GLB keeps positions (node translation applied) and texture coordinates
-    assert np.allclose(np.sort(g.vertices, axis=0)[[0, -1]], np.sort(mesh.vertices, axis=0)[[0, -1]], atol=1e-5)
+    # the GLB keeps positions (node translation applied), turned from the scan's z up to glTF's +y up (it lay on
+    # its side in viewers), and texture coordinates
+    from photoreg.texture.export import Z_UP_TO_GLTF
+
+    up = mesh.vertices @ Z_UP_TO_GLTF.T
+    assert np.allclose(np.sort(g.vertices, axis=0)[[0, -1]], np.sort(up, axis=0)[[0, -1]], atol=1e-5)
+    assert np.allclose(Z_UP_TO_GLTF @ [0, 0, 1], [0, 1, 0]) and np.isclose(np.linalg.det(Z_UP_TO_GLTF), 1.0)
+    flat = export_glb(res.mesh, tmp_path / "z.glb", z_up=False)
+    gz = trimesh.load(flat, force="mesh", process=False)
+    assert np.allclose(np.sort(gz.vertices, axis=0)[[0, -1]], np.sort(mesh.vertices, axis=0)[[0, -1]], atol=1e-5)
     o = o3d.io.read_triangle_mesh(str(obj), True)
     assert len(o.triangles) == mesh.n_faces and o.has_triangle_uvs() and o.has_textures()
     og = o3d.io.read_triangle_model(str(glb))

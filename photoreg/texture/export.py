@@ -50,8 +50,16 @@ def _png_bytes(img: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def export_glb(mesh: Mesh, path) -> Path:
-    """Write a binary glTF 2.0 file with the textures embedded; returns the path."""
+#: scan frame (z up, as levelled scanners and georeferenced frames are) → glTF's frame (+y up, +z towards the
+#: viewer): (x, y, z) → (x, z, −y), a rotation of −90° about x
+Z_UP_TO_GLTF = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+
+
+def export_glb(mesh: Mesh, path, *, z_up: bool = True) -> Path:
+    """Write a binary glTF 2.0 file with the textures embedded; returns the path.
+
+    glTF is +y up; with ``z_up`` (the scan frame is z up) the model is turned by :data:`Z_UP_TO_GLTF`, so viewers
+    and Blender's importer show it upright (it lay on its side). The OBJ keeps the scan frame as it is."""
     _check(mesh)
     path = Path(path)
     F = mesh.n_faces
@@ -60,8 +68,10 @@ def export_glb(mesh: Mesh, path) -> Path:
     uk, inv = np.unique(key.ravel(), return_inverse=True)
     vid = uk // (len(mesh.uvs) + 1)
     tid = uk % (len(mesh.uvs) + 1)
+    turn = Z_UP_TO_GLTF if z_up else np.eye(3)
     offset = 0.5 * (mesh.vertices.min(0) + mesh.vertices.max(0)) if mesh.n_vertices else np.zeros(3)
-    pos = (mesh.vertices[vid] - offset).astype(np.float32)
+    pos = ((mesh.vertices[vid] - offset) @ turn.T).astype(np.float32)  # float64 difference, then float32
+    offset = turn @ offset
     uv = mesh.uvs[tid].astype(np.float32)
     uv[:, 1] = 1.0 - uv[:, 1]
     idx = inv.reshape(F, 3).astype(np.uint32)
