@@ -34,7 +34,7 @@ def run_demo(folder, *, seed: int = 0, n_photos: int = 12, quick: bool = False, 
         scene = make_grotto(seed, n_photos=n_photos, scale=0.5 if quick else 1.0)
         written = scene.save(folder)
         for k, v in written.items():
-            echo(f"  wrote {k}: {v}")
+            echo(f"  wrote {k}: " + (f"{len(v)} files in {Path(v[0]).parent}" if isinstance(v, list) and v else str(v)))
     gt = json.loads(gt_path.read_text())
     gt_cams = {Path(c.get("image", c["name"])).name: Camera.from_dict(c) for c in gt["cameras"]}
     echo(f"scene ready in {time.perf_counter() - t0:.1f} s; registering the photos (no poses given)")

@@ -902,10 +902,11 @@ def resect(pts2d, pts3d, image_size, *, camera: Camera | None = None, config: Re
         if not focal_checked:  # given focal length: free it only where the points determine it
             focal_checked = True
             if not (info["std_focal_px"] < cfg.max_focal_rel_std * new.fx):
-                focal_note = (f"focal length held at the given {camera.fx:.1f} px: the points do not determine it "
-                              f"(σf {info['std_focal_px']:.3g} px)")
+                sigma_f = info["std_focal_px"]
                 refine_focal = False
                 new, info = refine(cam, inl, dist_terms, False, False)
+                focal_note = (f"focal length held at the given {new.fx:.1f} px: the points do not determine it "
+                              f"(σf {sigma_f:.3g} px)")
         cam = new
         res = reprojection_errors(cam, uv, X)
         new_inl = np.isfinite(res) & (res < thr)

@@ -168,8 +168,10 @@ def run(args) -> int:
     pk = report["packing"]
     print(f"textured {report['faces']} faces from {report['views']} views: {report['charts']['charts']} charts, "
           f"{pk['pages']} page(s) {pk['page_sizes']}, occupancy {pk['occupancy_rectangles']:.2f}, "
-          f"{report['faces_filled']} faces filled, seam score {report['seams']['seam_score']:.2f}, "
-          f"{report['times_s']['total']:.1f} s → {out}")
+          f"seam score {report['seams']['seam_score']:.2f}, {report['times_s']['total']:.1f} s → {out}")
+    if report["faces_filled"]:  # their colour is interpolated from the neighbouring seen faces
+        print(f"  {report['faces_filled']} faces ({100 * report['faces_filled'] / max(report['faces'], 1):.0f} %) are "
+              "seen by no photo: their colour is filled in from seen neighbours (add photos of those areas)")
     if holdout is not None:
         h = report["heldout"]
         print(f"held-out {h['view']}: PSNR {h['psnr_raw']:.2f} dB raw, {h['psnr_colour_fit']:.2f} dB colour-fitted")
