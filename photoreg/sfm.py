@@ -63,6 +63,9 @@ from .progress import ProgressFn
 
 log = logging.getLogger(__name__)
 
+#: file in an SfM work folder once its feature extraction finished (the database is then reused by reuse_database)
+FEATURES_DONE = "features.done"
+
 __all__ = ["SfMConfig", "SfMModel", "run_sfm", "register_remaining", "select_pairs", "camera_from_colmap",
            "camera_to_colmap", "colmap_model_for", "SUPPORTED_CAMERA_MODELS"]
 
@@ -624,7 +627,7 @@ def _run_sfm(image_paths: Sequence, work_dir, *, config: SfMConfig | None, known
     image_dir = work / "images"
     db_path = work / "database.db"
     reused = None
-    done_marker = work / "features.done"  # extraction finished: resumed at matching (each group gets one camera)
+    done_marker = work / FEATURES_DONE  # extraction finished: resumed at matching (each group gets one camera)
     if reuse_database and cfg.features == "colmap" and db_path.is_file() and done_marker.is_file():
         try:
             with pycolmap.Database.open(db_path) as db:

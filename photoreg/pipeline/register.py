@@ -349,7 +349,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
 
     # ---- 01 sfm
     def step_sfm(tmp: Path) -> dict:
-        from ..sfm import SfMConfig, run_sfm
+        from ..sfm import FEATURES_DONE, SfMConfig, run_sfm
 
         scfg = SfMConfig(**cfg.sfm)
         # features and matches go to a folder that outlives a killed run (the step's tmp does not): the next run
@@ -358,7 +358,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         for stale in project.work.glob(".01_sfm.partial-*"):
             if stale != partial:
                 shutil.rmtree(stale, ignore_errors=True)
-        resumed = (partial / "database.db").is_file()
+        resumed = (partial / FEATURES_DONE).is_file()  # run_sfm keeps a database whose extraction finished
         say(f"structure from motion over {len(readable)} photos"
             + (" (resuming: the features and matches of the interrupted run are kept)" if resumed else ""))
         try:
