@@ -12,6 +12,7 @@ built here (exact photos of a known pattern, optionally with distortion and pose
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -281,7 +282,7 @@ def test_obj_and_glb_load_in_trimesh_and_open3d(plane, tmp_path):
     assert all(v["byteOffset"] + v["byteLength"] <= blen and v["byteOffset"] % 4 == 0 for v in js["bufferViews"])
 
 
-def test_cli_texture_json_cameras(plane, tmp_path):
+def test_cli_texture_json_cameras(plane, tmp_path, caplog):
     mesh, cams, photos = plane
     from photoreg.cli import main
     from photoreg.mesh import write_mesh
@@ -308,6 +309,23 @@ def test_cli_texture_json_cameras(plane, tmp_path):
     with pytest.raises(SystemExit) as e:  # --name with folders wrote outside --out
         main(args + ["--name", "../escaped"])
     assert e.value.code == 2 and not (tmp_path / "escaped.obj").exists()
+    # cameras naming images in a sub-folder (Bundler's list.txt: undistorted/…) the --images folder lacks: the
+    # images of the same name are used, with a warning (they were used silently, though an undistorted copy has
+    # other cameras); where the sub-folder is there, no warning
+    import logging
+
+    (tmp_path / "cameras_sub.json").write_text(json.dumps([c.copy(name=f"undistorted/{c.name}.png").to_dict()
+                                                           for c in cams]))
+    sub = ["-q", "texture", "--mesh", str(tmp_path / "mesh.ply"), "--cameras", str(tmp_path / "cameras_sub.json"),
+           "--max-page", "512", "--no-glb"]
+    with caplog.at_level(logging.WARNING):
+        assert main(sub + ["--images", str(tmp_path / "images"), "--out", str(tmp_path / "t_sub")]) == 0
+    assert f"{len(cams)} camera(s) name an image in a sub-folder" in caplog.text, caplog.text
+    caplog.clear()
+    shutil.copytree(tmp_path / "images", tmp_path / "set" / "undistorted")
+    with caplog.at_level(logging.WARNING):
+        assert main(sub + ["--images", str(tmp_path / "set"), "--out", str(tmp_path / "t_set")]) == 0
+    assert "name an image in a sub-folder" not in caplog.text
 
 
 def test_no_view_sees_any_face_is_an_input_error_leaving_no_output(plane, tmp_path):

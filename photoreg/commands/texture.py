@@ -127,15 +127,21 @@ def run(args) -> int:
     require_folder(img_d, "image folder", field="--images")
     mesh = read_mesh(mesh_p)
     cams = load_cameras(cams_p, img_d)
-    used, images = [], []
+    used, images, by_stem = [], [], []
     for c in cams:
         p = _image_path(img_d, c.name)
         if p is None:
             log.warning("no image for camera %r in %s: view dropped", c.name, img_d)
             continue
+        if Path(c.name).parent != Path(".") and p != img_d / c.name:
+            by_stem.append(f"{c.name} → {p.name}")
         im = read_image(p, "photo")
         used.append(c)
         images.append(im)
+    if by_stem:  # e.g. Bundler's list.txt names undistorted/ copies: the cameras are theirs, not the originals'
+        log.warning("%d camera(s) name an image in a sub-folder that %s does not have; the image of the same name "
+                    "there is used (%s%s): check it is that image (an undistorted copy has other cameras)",
+                    len(by_stem), img_d, ", ".join(by_stem[:3]), ", …" if len(by_stem) > 3 else "")
     holdout = None
     if args.holdout:
         hits = [i for i, c in enumerate(used) if args.holdout in (c.name, Path(c.name).stem)]
