@@ -166,6 +166,34 @@ def test_degenerate_nonmanifold_and_blind_views_are_handled_and_reported(plane):
     assert np.isfinite(res.mesh.uvs).all() and (res.mesh.uvs >= 0).all() and (res.mesh.uvs <= 1).all()
 
 
+def test_unseen_faces_are_filled_smoothly_from_the_rim():
+    """Faces no photo sees were filled with the colour of the nearest seen face (18.6 RMS on this
+    ramp: streaks). The harmonic fill blends from the whole rim: 4.9 RMS measured."""
+    from photoreg.texture.bake import fill_colors
+
+    n = 41
+    xs, ys = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n))
+    V = np.stack([xs.ravel(), ys.ravel(), np.zeros(n * n)], 1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    F = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    cen = V[F].mean(1)
+    truth = np.stack([255 * cen[:, 0], 255 * cen[:, 1], 128 + 100 * np.sin(3 * cen[:, 0])], 1).astype(np.float32)
+    hole = np.hypot(cen[:, 0] - 0.5, cen[:, 1] - 0.5) < 0.25
+    col = truth.copy()
+    col[hole] = np.nan
+    # an island (two faces of their own, seen by nothing) takes the global mean
+    F2 = np.vstack([F, [[n * n, n * n + 1, n * n + 2], [n * n + 1, n * n + 3, n * n + 2]]])
+    col2 = np.vstack([col, np.full((2, 3), np.nan, np.float32)])
+    pairs, _ = face_adjacency(F2)
+    out = fill_colors(col2, pairs)
+    assert out.dtype == np.float32 and np.isfinite(out).all()
+    assert np.array_equal(out[:len(F)][~hole], truth[~hole])  # seen faces keep their colour
+    rms = float(np.sqrt(np.mean((out[:len(F)][hole] - truth[hole]) ** 2)))
+    assert rms < 7.0, rms
+    assert np.allclose(out[len(F):], np.nanmean(col, axis=0), atol=1e-3)
+
+
 def test_packing_respects_page_limit_and_lowers_texel_scale(plane):
     mesh, cams, photos = plane
     res = texture_mesh(mesh, cams, photos, TextureConfig(max_page=256, blend=False))

@@ -85,28 +85,58 @@ def face_colors(charts: Charts, frames: list, gains=None, corrections=None) -> n
 
 
 def fill_colors(colors: np.ndarray, pairs: np.ndarray) -> np.ndarray:
-    """Fill NaN rows with the colour of the nearest textured face over the face adjacency
-    (hops; the global mean for islands no textured face reaches)."""
-    from scipy.sparse.csgraph import dijkstra
+    """Fill NaN rows (faces no photo sees) smoothly from the textured faces around them.
 
-    col = colors.copy()
+    The fill is harmonic over the face adjacency: every unseen face takes the mean colour of its
+    neighbours, with the textured faces held fixed (a sparse Laplace solve), so a hole blends from the
+    colours at its rim instead of repeating the nearest rim face in streaks. Islands that no textured
+    face reaches take the global mean.
+    """
+    from scipy.sparse.csgraph import connected_components
+
+    col = np.asarray(colors, np.float64).copy()
     todo = np.isnan(col[:, 0])
     if not todo.any():
-        return col
-    known = np.flatnonzero(~todo)
-    if not len(known):
+        return col.astype(colors.dtype, copy=False)
+    known = ~todo
+    if not known.any():
         col[:] = 128.0
-        return col
+        return col.astype(colors.dtype, copy=False)
     F = len(col)
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
     A = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(F, F)).tocsr()
-    _, _, src = dijkstra(A, directed=False, indices=known, unweighted=True, min_only=True,
-                         return_predecessors=True)
-    reach = todo & (src >= 0)
-    col[reach] = colors[src[reach]]
+    A = ((A + A.T) > 0).astype(np.float64)
+    _, comp = connected_components(A, directed=False)
+    reach = todo & np.isin(comp, np.unique(comp[known]))
     rest = todo & ~reach
     if rest.any():
         col[rest] = np.nanmean(colors, axis=0)
-    return col
+    u = np.flatnonzero(reach)
+    if len(u):
+        Auu = A[u][:, u]
+        rhs = A[u][:, np.flatnonzero(known)] @ col[known]
+        deg = np.asarray(A[u].sum(axis=1)).ravel()
+        L = (sp.diags(deg) - Auu).tocsc()
+        col[u] = _solve_laplace(L, rhs, deg)
+    return col.astype(colors.dtype, copy=False)
+
+
+def _solve_laplace(L, rhs: np.ndarray, deg: np.ndarray) -> np.ndarray:
+    """Solve ``L x = rhs`` (L: a non-singular graph Laplacian block, rhs (n, 3)): a sparse LU up to a million
+    unknowns (6 s for 540 k on this kind of machine), beyond that a bounded number of Jacobi-preconditioned
+    conjugate-gradient steps per channel (an approximate, still smooth fill)."""
+    from scipy.sparse.linalg import LinearOperator, cg, splu
+
+    n = L.shape[0]
+    if n <= 1_000_000:
+        return np.atleast_2d(splu(L).solve(rhs)).reshape(n, -1)
+    M = LinearOperator((n, n), matvec=lambda x: x / deg)
+    out = np.empty_like(rhs)
+    for c in range(rhs.shape[1]):
+        x, _info = cg(L, rhs[:, c], rtol=1e-4, maxiter=500, M=M)
+        out[:, c] = x
+    return out
 
 
 def _copy_block(frame, x0, y0, x1, y1):
