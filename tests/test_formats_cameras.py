@@ -378,6 +378,30 @@ def test_bundler_round_trip_and_convention(tmp_path):
         X = _points(c)
         uv = _bundler_project(b.f[i], b.k[i, 0], b.k[i, 1], b.R[i], b.t[i], c.width, c.height, X)
         assert np.abs(uv - c.project(X)).max() < 1e-8
+    # view lists: each observation as "cam key x y", x right / y up from the image centre (the manual's p')
+    pts = _points(cams[0])[:7]
+    obs = [(np.array([0, 3, 5]), cams[0].project(pts[[0, 3, 5]])), (np.zeros(0, int), np.zeros((0, 2))),
+           (np.array([3]), np.array([[10.5, 20.25]]))] + [(np.zeros(0, int), np.zeros((0, 2)))] * (len(cams) - 3)
+    bundler.write_bundler(tmp_path / "v", cams, points3d=pts, observations=obs)
+    bv = bundler.read_bundle_out(tmp_path / "v" / "bundle.out")
+    assert [len(v) for v in bv.views] == [1, 0, 0, 2, 0, 1, 0]
+    assert np.array_equal(bv.views[3][:, :2], [[0, 1], [2, 0]])  # camera, key (index in the camera's list)
+    c2 = cams[2]
+    assert np.allclose(bv.views[3][1, 2:], [10.5 - (c2.width - 1) / 2, (c2.height - 1) / 2 - 20.25], atol=1e-4)
+    for j in (0, 3, 5):  # camera 0's: the manual's projection of the point lands on the listed x, y
+        _ci, _key, x, y = bv.views[j][0]
+        c0 = cams[0]
+        pp = _bundler_project(bv.f[0], bv.k[0, 0], bv.k[0, 1], bv.R[0], bv.t[0], c0.width, c0.height, pts[j:j + 1])
+        assert np.abs(pp[0] - [x + (c0.width - 1) / 2, (c0.height - 1) / 2 - y]).max() < 1e-3
+    with pytest.raises(InputError, match="observation lists"):
+        bundler.write_bundler(tmp_path / "w", cams, points3d=pts, observations=obs[:2])
+    with pytest.raises(InputError, match="point indices"):
+        bundler.write_bundler(tmp_path / "w", cams, points3d=pts, observations=[(np.array([9]), np.zeros((1, 2)))]
+                              + obs[1:])
+    with pytest.raises(InputError, match="not finite"):
+        bundler.write_bundler(tmp_path / "w", cams, points3d=pts,
+                              observations=[(np.array([1]), np.full((1, 2), np.nan))] + obs[1:])
+    assert not (tmp_path / "w").exists()
     with pytest.raises(InputError, match="cannot be written exactly"):
         bundler.write_bundler(tmp_path / "x", _random_cameras(11, n=2))
     approx = bundler.write_bundler(tmp_path / "x", _random_cameras(11, n=2), strict=False)

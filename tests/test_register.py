@@ -160,6 +160,18 @@ def test_pmvs_and_bundler_exports_carry_resampled_photos(registered):
             shifted = sample(b_img, uv1[ok] + [1.0, 0.0])
             r, r_shift = np.corrcoef(va, vb)[0, 1], np.corrcoef(va, shifted)[0, 1]
             assert r >= 0.999 and (1 - r) < 0.5 * (1 - r_shift), (fmt, name, r, r_shift)
+    # Bundler's points carry their view lists (Bundle2PMVS / CMVS read them), in the resampled cameras' pixels
+    from photoreg.formats.bundler import read_bundle_out
+
+    b = read_bundle_out(root / "cameras" / "bundler" / "bundle.out")
+    back = read_cameras(root / "cameras" / "bundler")
+    assert len(b.points) > 100 and all(len(v) >= 2 for v in b.views)
+    res = []
+    for X, v in zip(b.points[::10], b.views[::10]):
+        for ci, _key, x, y in v:
+            c = back[int(ci)]
+            res.append(np.linalg.norm(c.project(X[None])[0] - [x + (c.width - 1) / 2, (c.height - 1) / 2 - y]))
+    assert np.median(res) < 1.0 and np.percentile(res, 95) < 3.0, (np.median(res), np.percentile(res, 95))
 
 
 def test_killed_run_resumes_from_last_finished_step(grotto_project, tmp_path):

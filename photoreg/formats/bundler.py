@@ -104,6 +104,28 @@ def bundler_from_camera(camera: Camera, strict: bool = True, tol_px: float = 1e-
     return f, k1, k2, _FLIP @ camera.R, _FLIP @ camera.t
 
 
+def _view_lists(observations, cameras, n: int) -> list[str]:
+    """Per point the view-list line ``<m> <cam key x y> …`` (Bundler pixels: centre origin, y up)."""
+    if observations is None:
+        return ["0"] * n
+    if len(observations) != len(cameras):
+        raise InputError(f"{len(observations)} observation lists for {len(cameras)} cameras", field="observations")
+    entries: list[list[str]] = [[] for _ in range(n)]
+    for ci, (c, ob) in enumerate(zip(cameras, observations)):
+        pid = np.asarray(ob[0], dtype=np.int64).reshape(-1)
+        uv = np.asarray(ob[1], dtype=np.float64).reshape(-1, 2)
+        if len(pid) != len(uv) or (len(pid) and (pid.min() < 0 or pid.max() >= n)):
+            raise InputError(f"observations of camera {ci}: {len(pid)} point indices (0…{n - 1} expected) for "
+                             f"{len(uv)} pixels", field="observations")
+        if not np.isfinite(uv).all():
+            raise InputError(f"observations of camera {ci}: pixel coordinates are not finite", field="observations")
+        x = uv[:, 0] - (c.width - 1) / 2
+        y = (c.height - 1) / 2 - uv[:, 1]
+        for key, (j, xx, yy) in enumerate(zip(pid.tolist(), x.tolist(), y.tolist())):
+            entries[j].append(f"{ci} {key} {xx:.4f} {yy:.4f}")
+    return [" ".join([str(len(e))] + e) for e in entries]
+
+
 # ------------------------------------------------------------------------------------------- reading
 class _Tokens:
     """Whitespace tokens with their line numbers (Bundler reads with fscanf, so layout is free)."""
@@ -277,10 +299,13 @@ def _sizes(image_sizes, names, n, path, list_file, image_dir, registered) -> lis
 
 # ------------------------------------------------------------------------------------------- writing
 def write_bundler(dest, cameras: Sequence[Camera], *, image_names=None, points3d=None, colors=None,
-                  strict: bool = True, list_name: str = "list.txt") -> list[Path]:
+                  observations=None, strict: bool = True, list_name: str = "list.txt") -> list[Path]:
     """Write ``bundle.out`` (v0.3) and ``list.txt``; ``dest`` is a folder or the ``.out`` path.
 
-    Points (``points3d`` (N,3) + ``colors``) are written with empty view lists. Returns both paths.
+    Points (``points3d`` (N,3) + ``colors``) get their view lists from ``observations``: one
+    ``(point_index (k,), uv (k, 2))`` per camera, ``uv`` in that camera's (OpenCV) pixels; the key of an
+    observation is its index in the camera's list (there are no ``.key`` files). Without
+    ``observations`` the view lists are empty; Bundle2PMVS / CMVS need them (``vis.dat``). Returns both paths.
     """
     dest = Path(dest)
     bundle = dest if dest.suffix.lower() == ".out" else dest / "bundle.out"
@@ -299,7 +324,10 @@ def write_bundler(dest, cameras: Sequence[Camera], *, image_names=None, points3d
         lines += [fmt_floats(row) for row in Rb]
         lines.append(fmt_floats(tb))
     if pts is not None:
-        for p, col in zip(pts[0], pts[1].tolist()):
-            lines += [fmt_floats(p), f"{col[0]} {col[1]} {col[2]}", "0"]
+        views = _view_lists(observations, cameras, len(pts[0]))
+        for p, col, vl in zip(pts[0], pts[1].tolist(), views):
+            lines += [fmt_floats(p), f"{col[0]} {col[1]} {col[2]}", vl]
+    elif observations is not None:
+        raise InputError("observations need points3d", field="observations")
     list_path = bundle.parent / list_name
     return [atomic_write(bundle, "\n".join(lines) + "\n"), atomic_write(list_path, "\n".join(names) + "\n")]

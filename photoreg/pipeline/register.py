@@ -661,7 +661,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         # one pass over the photos (each read once): colours of the COLMAP points, resampled PMVS / Bundler images
         fmts = list(cfg.formats)
         sparse = None
-        if {"colmap", "colmap-bin", "openmvs"} & set(fmts):
+        if {"colmap", "colmap-bin", "openmvs", "bundler"} & set(fmts):
             adjusted = project.step_dir("05_adjust") / "model"
             if (adjusted / "model.json").is_file():  # the adjusted SfM tie points: multi-view tracks
                 sparse = _sfm_points_for_export(load_model(adjusted), names, cams)
@@ -671,7 +671,8 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                    if f in fmts and (t := _resampled_cameras(f, cams)) is not None}
         resampled = _photo_pass(tmp / "cameras", names, cams, sparse, targets, project.root / "photos", say)
         if sparse is not None:
-            say(f"cameras/colmap, openmvs: {len(sparse[0])} sparse points ({sparse[3]}), mean track length "
+            which = ", ".join(f for f in ("colmap", "colmap-bin", "openmvs", "bundler") if f in fmts)
+            say(f"cameras/{which}: {len(sparse[0])} sparse points ({sparse[3]}), mean track length "
                 f"{sum(len(o[0]) for o in sparse[2]) / max(1, len(sparse[0])):.1f}")
         for fmt in fmts:
             opts = {"image_dir": photos_rel} if fmt == "nerfstudio" else {}
@@ -687,9 +688,14 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                                           image_names=[f"images/{n}" for n in names],
                                           points3d=(sparse[0], sparse[1]) if sparse is not None else None,
                                           observations=sparse[2] if sparse is not None else None)
-                elif fmt == "bundler" and fmt in targets:  # the resampled photos, in their centred cameras
-                    paths = write_cameras(tmp / "cameras" / fmt, targets[fmt], fmt,
-                                          image_names=[f"undistorted/{n}" for n in names])
+                elif fmt == "bundler":  # with the tie points' view lists (what Bundle2PMVS / CMVS read)
+                    bcams = targets.get(fmt, cams)  # the resampled photos, in their centred cameras
+                    bopts = {} if sparse is None else {
+                        "points3d": (sparse[0], sparse[1]),
+                        "observations": [(pid, dst.normalized_to_pixels(src.pixels_to_normalized(uv)))
+                                         for (pid, uv), src, dst in zip(sparse[2], cams, bcams)]}
+                    paths = write_cameras(tmp / "cameras" / fmt, bcams, fmt, image_names=(
+                        [f"undistorted/{n}" for n in names] if fmt in targets else names), **bopts)
                 else:
                     paths = write_cameras(tmp / "cameras" / fmt, cams, fmt, image_names=names, **opts)
                 paths = list(paths) + resampled.get(fmt, [])
