@@ -194,6 +194,48 @@ def test_unseen_faces_are_filled_smoothly_from_the_rim():
     assert np.allclose(out[len(F):], np.nanmean(col, axis=0), atol=1e-3)
 
 
+def test_filled_faces_shade_smoothly_across_their_edges(plane):
+    """A strip hanging below the plane's far edge, hidden from every photo, is filled from the plane's
+    colours. Each filled face used to be one flat colour (jumps at every edge); its corners now carry
+    vertex colours interpolated over the face, so two filled faces agree on their shared edge (measured:
+    largest jump at an edge midpoint 0.25 grey levels; 11 at the 95th percentile with flat faces)."""
+    from photoreg.texture.metrics import sample_texture
+
+    mesh, cams, photos = plane
+    n = 40
+    V = mesh.vertices
+    edge = np.flatnonzero(np.isclose(V[:, 1], 1.0))
+    edge = edge[np.argsort(V[edge, 0])]
+    rows = [edge]
+    Vs = [V]
+    for k in range(1, 6):  # five rows of vertices below the edge, 0.1 m apart
+        Vs.append(np.stack([V[edge, 0], np.ones(n + 1), np.full(n + 1, -0.1 * k)], 1))
+        rows.append(len(V) + (k - 1) * (n + 1) + np.arange(n + 1))
+    Fs = [mesh.faces]
+    for r0, r1 in zip(rows[:-1], rows[1:]):
+        Fs += [np.stack([r0[:-1], r1[:-1], r1[1:]], 1), np.stack([r0[:-1], r1[1:], r0[1:]], 1)]
+    strip = Mesh(np.vstack(Vs), np.vstack(Fs))
+    res = texture_mesh(strip, cams, photos, TextureConfig(max_page=1024))
+    filled = np.flatnonzero(res.charts.face_chart < 0)
+    assert len(filled) >= 2 * n * 5  # the strip
+    pairs, shared = face_adjacency(strip.faces)
+    both = np.isin(pairs[:, 0], filled) & np.isin(pairs[:, 1], filled)
+    pairs, shared = pairs[both], shared[both]
+
+    def bary_of(faces, verts):  # barycentric coordinates of the midpoint of edge (a, b) in each face
+        out = np.zeros((len(faces), 3))
+        for k in range(3):
+            out[:, k] = 0.5 * ((strip.faces[faces, k] == verts[:, 0]) | (strip.faces[faces, k] == verts[:, 1]))
+        return out
+
+    s0 = sample_texture(res.mesh, pairs[:, 0], bary_of(pairs[:, 0], shared))
+    s1 = sample_texture(res.mesh, pairs[:, 1], bary_of(pairs[:, 1], shared))
+    jump = np.abs(s0 - s1).max(1)
+    inner = sample_texture(res.mesh, filled, np.full((len(filled), 3), 1 / 3))
+    assert inner.std(0).max() > 5  # the fill varies along the strip (the plane's colours), it is not flat grey
+    assert np.percentile(jump, 95) < 2.0 and jump.max() < 4.0, (np.percentile(jump, 95), jump.max())
+
+
 def test_packing_respects_page_limit_and_lowers_texel_scale(plane):
     mesh, cams, photos = plane
     res = texture_mesh(mesh, cams, photos, TextureConfig(max_page=256, blend=False))

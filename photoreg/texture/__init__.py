@@ -34,7 +34,7 @@ from ..errors import InputError
 from ..mesh import Mesh
 from .adjust import _check_edit, adjust_seams, apply_uv_edits, read_uv_edits
 from .atlas import Charts, Packing, build_charts, pack_charts
-from .bake import bake, face_colors, fill_colors, make_frames
+from .bake import bake, face_colors, fill_colors, make_frames, vertex_colors
 from .blend import apply_view_gains, blend, level_seams, view_gains
 from .export import export_glb, export_obj
 from .metrics import heldout_metrics, render_textured, seam_score
@@ -76,7 +76,7 @@ class TextureConfig:
     adjust_radius_px: float = bounded(40.0, gt=0)  # influence radius of the automatic correction (photo pixels)
     adjust_max_shift_px: float = bounded(6.0, gt=0)  # larger estimated shifts are rejected as outliers
     uv_edits: list = field(default_factory=list)  # manual edits: [{point, displacement|pixels, radius, view?}]
-    fill_cell: int = bounded(4, ge=1)  # texels of each constant-colour cell of a face no view sees
+    fill_cell: int = bounded(4, ge=1)  # texels of the cell of a face no view sees (≥ 2: colours interpolated over it)
     seed: int = bounded(0, ge=0)
 
     def __post_init__(self):
@@ -205,8 +205,8 @@ def texture_mesh(mesh: Mesh, cameras, images, config: TextureConfig | None = Non
     col = face_colors(charts, frames, bake_gains, corrections)
     fill = fill_colors(col, pairs)
     t = lap("fill", t)
-    out = bake(mesh, charts, packing, frames, fill=fill, fill_cell=cfg.fill_cell, gains=bake_gains,
-               corrections=corrections, progress=progress)
+    out = bake(mesh, charts, packing, frames, fill=fill, fill_vertex=vertex_colors(mesh.faces, fill, mesh.n_vertices),
+               fill_cell=cfg.fill_cell, gains=bake_gains, corrections=corrections, progress=progress)
     t = lap("bake", t)
     seams = seam_score(out, charts.face_chart, pairs, edges)
     t = lap("seam_score", t)

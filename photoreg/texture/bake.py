@@ -17,7 +17,7 @@ import scipy.sparse as sp
 from ..mesh import Mesh
 from .atlas import Charts, Packing
 
-__all__ = ["make_frames", "sample_frames", "face_colors", "fill_colors", "bake"]
+__all__ = ["make_frames", "sample_frames", "face_colors", "fill_colors", "vertex_colors", "bake"]
 
 log = logging.getLogger(__name__)
 
@@ -155,13 +155,30 @@ def _copy_block(frame, x0, y0, x1, y1):
     return blk
 
 
+def vertex_colors(faces: np.ndarray, face_col: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Per vertex the mean colour of the faces around it ((V, 3) float32; 128 for a vertex in no face)."""
+    acc = np.zeros((n_vertices, 3))
+    cnt = np.zeros(n_vertices)
+    for k in range(3):
+        np.add.at(acc, faces[:, k], face_col)
+        np.add.at(cnt, faces[:, k], 1.0)
+    out = np.full((n_vertices, 3), 128.0)
+    has = cnt > 0
+    out[has] = acc[has] / cnt[has, None]
+    return out.astype(np.float32)
+
+
 def bake(mesh: Mesh, charts: Charts, packing: Packing, frames: list, *, fill: np.ndarray | None = None,
-         fill_cell: int = 4, gains=None, corrections=None, background=(128, 128, 128), progress=None) -> Mesh:
+         fill_vertex: np.ndarray | None = None, fill_cell: int = 4, gains=None, corrections=None,
+         background=(128, 128, 128), progress=None) -> Mesh:
     """The textured mesh: same vertices and faces, UVs into the pages, one texture per page.
 
-    ``fill`` (F, 3): colours of the faces without a chart. ``gains`` = (gain (C, 3), offset (C, 3))
-    per chart, applied as ``(x - 128) gain + 128 + offset`` while copying. ``corrections`` =
-    (per-view reduced correction images, downscale) from :func:`~photoreg.texture.blend.blend`.
+    ``fill`` (F, 3): colours of the faces without a chart; with ``fill_vertex`` (V, 3) such a face's
+    cell holds its corners' colours instead, interpolated over the face (its three UVs on three texel
+    centres of the cell), so filled regions shade smoothly instead of face by face.
+    ``gains`` = (gain (C, 3), offset (C, 3)) per chart, applied as ``(x - 128) gain + 128 + offset``
+    while copying. ``corrections`` = (per-view reduced correction images, downscale) from
+    :func:`~photoreg.texture.blend.blend`.
     """
     from .blend import correction_block
 
@@ -200,17 +217,35 @@ def bake(mesh: Mesh, charts: Charts, packing: Packing, frames: list, *, fill: np
         cols, _rows = packing.fill_grid
         k = np.arange(len(nofill))
         fx0, fy0 = packing.fill_offset
-        cx = fx0 + (k % cols) * fill_cell + (fill_cell - 1) / 2.0
-        cy = fy0 + (k // cols) * fill_cell + (fill_cell - 1) / 2.0
-        tex[nofill] = np.stack([cx, cy], axis=1)[:, None, :]
+        x0 = fx0 + (k % cols) * fill_cell
+        y0 = fy0 + (k // cols) * fill_cell
         page_of_face[nofill] = packing.fill_page
         pg = pages[packing.fill_page]
-        colr = np.clip(fill[nofill] + 0.5, 0, 255).astype(np.uint8) if fill is not None else \
-            np.broadcast_to(np.asarray(background, np.uint8), (len(nofill), 3))
-        ix = (fx0 + (k % cols) * fill_cell)[:, None, None] + np.arange(fill_cell)[None, None, :]
-        iy = (fy0 + (k // cols) * fill_cell)[:, None, None] + np.arange(fill_cell)[None, :, None]
-        pg[np.broadcast_to(iy, (len(k), fill_cell, fill_cell)), np.broadcast_to(ix, (len(k), fill_cell, fill_cell))] = \
-            colr[:, None, None, :]
+        smooth = fill_vertex is not None and fill_cell >= 2
+        if smooth:  # corners on texel centres (0, 0), (s−1, 0), (0, s−1) of the cell
+            e = fill_cell - 1
+            tex[nofill] = np.stack([np.stack([x0, y0], 1), np.stack([x0 + e, y0], 1), np.stack([x0, y0 + e], 1)], 1)
+        else:
+            tex[nofill] = np.stack([x0 + (fill_cell - 1) / 2.0, y0 + (fill_cell - 1) / 2.0], axis=1)[:, None, :]
+        ar = np.arange(fill_cell)
+        if smooth:  # barycentric weights of every texel of the cell (extrapolated beyond the hypotenuse)
+            bj, bi = np.meshgrid(ar / e, ar / e, indexing="ij")  # (row = y, column = x)
+            wts = np.stack([1.0 - bi - bj, bi, bj], -1).astype(np.float32)  # (s, s, 3)
+        for a in range(0, len(nofill), 100_000):
+            kk = slice(a, a + 100_000)
+            if smooth:
+                cc = fill_vertex[mesh.faces[nofill[kk]]].astype(np.float32)  # (k, 3 corners, 3)
+                colr = np.clip(np.einsum("yxc,kcd->kyxd", wts, cc) + 0.5, 0, 255).astype(np.uint8)
+            elif fill is not None:
+                colr = np.broadcast_to(np.clip(fill[nofill[kk]] + 0.5, 0, 255).astype(np.uint8)[:, None, None, :],
+                                       (len(nofill[kk]), fill_cell, fill_cell, 3))
+            else:
+                colr = np.broadcast_to(np.asarray(background, np.uint8), (len(nofill[kk]), fill_cell, fill_cell, 3))
+            iy = y0[kk][:, None, None] + ar[None, :, None]
+            ix = x0[kk][:, None, None] + ar[None, None, :]
+            n_k = len(nofill[kk])
+            shape = (n_k, fill_cell, fill_cell)
+            pg[np.broadcast_to(iy, shape), np.broadcast_to(ix, shape)] = colr
     # one UV per (chart or fill face, vertex)
     owner = np.where(has, fc, charts.n_charts + np.cumsum(~has) - 1)
     key = owner[:, None] * np.int64(mesh.n_vertices) + mesh.faces
