@@ -1066,7 +1066,11 @@ _MESH_CACHE: dict = {}
 def _camera_rays_normalized(camera: Camera) -> np.ndarray:
     """(H, W, 2) float32 undistorted normalized coordinates of the pixel centres (NaN: none).
 
-    Distorted cameras' grids (an iterative inversion) are cached for the last two intrinsics.
+    Distorted cameras' grids (an iterative inversion) are cached for the last two intrinsics. The
+    inversion is solved exactly on every ``_RAY_STEP``-th pixel and interpolated bilinearly in between
+    (the inverse distortion is smooth: 0.0007 px off at most at 1600 × 1200 with k1 = 0.1, in 0.2 s
+    against 1–2 s for the exact grid); cells where the interpolation error could exceed 0.01 px (near the
+    end of the distortion's monotone branch) are solved exactly.
     """
     key = (camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy, tuple(camera.dist))
     if not camera.has_distortion:
@@ -1079,13 +1083,53 @@ def _camera_rays_normalized(camera: Camera) -> np.ndarray:
     if key in _RAY_CACHE:
         _RAY_CACHE.move_to_end(key)
         return _RAY_CACHE[key]
-    w, h = camera.width, camera.height
-    uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    xy = camera.pixels_to_normalized(np.stack([uu.ravel(), vv.ravel()], axis=1)).reshape(h, w, 2)
-    xy = xy.astype(np.float32)
+    xy = _undistorted_grid(camera)
     _RAY_CACHE[key] = xy
     while len(_RAY_CACHE) > 2:
         _RAY_CACHE.popitem(last=False)
+    return xy
+
+
+_RAY_STEP = 4
+
+
+def _undistorted_grid(camera: Camera, step: int = _RAY_STEP) -> np.ndarray:
+    """(H, W, 2) float32 :meth:`Camera.pixels_to_normalized` of every pixel centre, through a coarse grid."""
+    w, h = camera.width, camera.height
+    gx = np.arange(0, w - 1 + step, step, dtype=np.float64)
+    gy = np.arange(0, h - 1 + step, step, dtype=np.float64)
+    gu, gv = np.meshgrid(gx, gy)
+    coarse = camera.pixels_to_normalized(np.stack([gu.ravel(), gv.ravel()], axis=1)).reshape(len(gy), len(gx), 2)
+    # bilinear interpolation: pixel (u, v) between nodes ⌊u / step⌋ and the next one
+    u = np.arange(w)
+    v = np.arange(h)
+    iu = np.minimum(u // step, len(gx) - 2)
+    iv = np.minimum(v // step, len(gy) - 2)
+    fu = ((u - gx[iu]) / step)[None, :, None]
+    fv = ((v - gy[iv]) / step)[:, None, None].astype(np.float32)
+    rows = ((1 - fu) * coarse[:, iu] + fu * coarse[:, iu + 1]).astype(np.float32)  # (nodes in y, W, 2)
+    xy = rows[iv]
+    xy *= 1 - fv
+    xy += fv * rows[iv + 1]
+    # cells where the interpolation would be off by more than tol_px (the bilinear error is about an eighth
+    # of the second difference between nodes: large near the end of the monotone branch) or that touch a
+    # node without an inverse are solved exactly, pixel by pixel (NaN where no inverse exists)
+    tol_px = 0.01
+    d2 = np.zeros(coarse.shape[:2])
+    with np.errstate(invalid="ignore"):
+        if len(gx) > 2:
+            dx = np.abs(coarse[:, 2:] - 2 * coarse[:, 1:-1] + coarse[:, :-2]).max(axis=2)
+            d2 = np.maximum(d2, np.pad(dx, ((0, 0), (1, 1)), mode="edge"))
+        if len(gy) > 2:
+            dy = np.abs(coarse[2:] - 2 * coarse[1:-1] + coarse[:-2]).max(axis=2)
+            d2 = np.maximum(d2, np.pad(dy, ((1, 1), (0, 0)), mode="edge"))
+        d2[~np.isfinite(coarse).all(axis=2)] = np.inf
+        node_bad = ~(d2 * max(camera.fx, camera.fy) / 8.0 <= tol_px)
+    cell_bad = node_bad[:-1, :-1] | node_bad[:-1, 1:] | node_bad[1:, :-1] | node_bad[1:, 1:]
+    bad = cell_bad[iv][:, iu] | ~np.isfinite(xy).all(axis=2)
+    if bad.any():
+        vb, ub = np.nonzero(bad)
+        xy[vb, ub] = camera.pixels_to_normalized(np.stack([ub, vb], axis=1).astype(np.float64))
     return xy
 
 

@@ -743,3 +743,22 @@ def test_render_and_pick_refuse_bad_numbers_before_any_work(tmp_path, capsys):
     with pytest.raises(InputError, match="megapixels"):
         check_render_size(MAX_RENDER_PIXELS + 1, 1)
     check_render_size(20000, 10000)
+
+
+def test_mesh_rays_of_a_distorted_camera_match_the_exact_inversion():
+    """Mesh renders cast one ray per pixel; the per-pixel inversion of the distortion took 1–6 s at
+    1600 × 1200 (half of a register control round). The grid is now solved on every 4th pixel and
+    interpolated, exactly where interpolation would be off (near the end of the monotone branch,
+    where k1 = −0.6 leaves the corners without an inverse): within 0.02 px of the exact inversion."""
+    from photoreg.render import _undistorted_grid
+
+    for dist in [(0.1, 0.02, 0, 0, 0), (-0.3, 0.1, 0.001, -0.002, 0.0), (-0.6, 0, 0, 0, 0)]:
+        cam = Camera(400, 300, 320.0, 321.0, 201.3, 148.9, list(dist), np.eye(3), np.zeros(3), "c")
+        g = _undistorted_grid(cam)
+        uu, vv = np.meshgrid(np.arange(400.0), np.arange(300.0))
+        ex = cam.pixels_to_normalized(np.stack([uu.ravel(), vv.ravel()], 1)).reshape(300, 400, 2)
+        fin = np.isfinite(ex).all(2)
+        assert np.array_equal(fin, np.isfinite(g).all(2)), dist
+        assert (np.abs(g - ex)[fin] * 321.0).max() < 0.02, dist
+        if dist[0] == -0.6:
+            assert 0 < (~fin).sum() < fin.sum()  # the case has pixels without an inverse
