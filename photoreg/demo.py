@@ -14,7 +14,7 @@ from pathlib import Path
 def run_demo(folder, *, seed: int = 0, n_photos: int = 12, quick: bool = False, echo=print) -> int:
     from .camera import Camera
     from .pipeline import write_json_atomic
-    from .pipeline.register import register_project
+    from .pipeline.register import ground_truth_lines, register_project
     from .progress import bar
     from .synthetic import make_grotto
 
@@ -42,17 +42,8 @@ def run_demo(folder, *, seed: int = 0, n_photos: int = 12, quick: bool = False, 
     ev = rep["ground_truth"]
     write_json_atomic(folder / "report" / "ground_truth_errors.json", ev)
     echo("")
-    echo(f"registered {ev['registered']} of {ev['total']} photos")
-    for n, r in sorted(ev["per_image"].items()):
-        if r is None:
-            echo(f"  {n}: not registered ({rep['skipped'].get(n, '')})")
-        else:
-            echo(f"  {n}: rotation {r['rotation_deg']:.4f}°, centre {r['centre_m'] * 1000:.2f} mm, "
-                 f"focal {r['focal_rel'] * 100:.3f} %, k1 {r['k1_rel'] * 100:.1f} %")
-    m = ev["median"]
-    if m:
-        echo(f"median: rotation {m['rotation_deg']:.4f}°, centre {m['centre_m'] * 1000:.2f} mm, "
-             f"focal {m['focal_rel'] * 100:.3f} %, k1 {m['k1_rel'] * 100:.1f} %")
+    for line in ground_truth_lines(ev, rep["skipped"]):
+        echo(line)
     echo(f"camera files: {folder / 'cameras'}")
     echo(f"report: {folder / 'report' / 'report.html'}")
     echo(f"demo finished in {time.perf_counter() - t0:.1f} s")

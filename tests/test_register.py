@@ -120,6 +120,30 @@ def test_camera_files_are_read_back(registered):
     assert set(posed) == set(cams) and all(np.abs(posed[n].P - c.P).max() < 1e-6 for n, c in cams.items())
 
 
+def test_register_compares_with_reference_cameras(registered, tmp_path):
+    """``--reference``: a finished project resumes every step and reports each photo's error against
+    reference cameras in any format the camera readers take (the demo's ground_truth.json here, and the
+    run's own COLMAP export, which must agree with the run to rounding)."""
+    root, rep, _ = registered
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    base = [sys.executable, "-m", "photoreg", "register", str(root)]
+    r = subprocess.run(base + ["--reference", str(root / "ground_truth.json")], env=env, capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "IMG_0001.jpg: rotation" in r.stdout and "median: rotation" in r.stdout
+    ev = json.loads((root / "report" / "report.json").read_text())["ground_truth"]
+    assert ev["registered"] == len(rep["registered"]) and ev["median"]["rotation_deg"] < 0.05
+    r = subprocess.run(base + ["--reference", str(root / "cameras" / "colmap")], env=env, capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    ev = json.loads((root / "report" / "report.json").read_text())["ground_truth"]
+    assert ev["median"]["rotation_deg"] < 1e-6 and ev["median"]["centre_m"] < 1e-6
+    bad = tmp_path / "other.json"
+    bad.write_text(json.dumps({"cameras": [dict(rep["cameras"]["IMG_0001.jpg"], name="DSC_1.jpg")]}))
+    r = subprocess.run(base + ["--reference", str(bad)], env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode != 0 and "other.json" in r.stderr and "DSC_1.jpg" in r.stderr, r.stderr[-2000:]
+
+
 def test_pmvs_and_bundler_exports_carry_resampled_photos(registered):
     """The photos have distortion and an off-centre principal point, which PMVS and Bundler cannot hold
     (nor mvs-texturing the distortion):

@@ -19,13 +19,17 @@ def add_arguments(p):
                    "only when none was oriented)")
     p.add_argument("--direct", action="store_true",
                    help="refine each photo directly against the scan (MI + edges) as the last step")
+    p.add_argument("--reference", type=Path, metavar="CAMERAS",
+                   help="cameras to compare the result with, in the scan frame (a camera file or folder: our JSON or "
+                        "a ground_truth.json, COLMAP, Metashape XML, Bundler, OpenMVS, ...): each photo's rotation, "
+                        "centre, focal and k1 error is printed and goes into the report")
 
 
 def run(args) -> int:
     import dataclasses
 
     from ..pipeline import Project
-    from ..pipeline.register import load_config, register_project
+    from ..pipeline.register import ground_truth_lines, load_config, reference_cameras, register_project
     from ..progress import bar
 
     cfg = load_config(Project(args.project))
@@ -41,8 +45,14 @@ def run(args) -> int:
     if changes:
         cfg = dataclasses.replace(cfg, **changes)
         cfg.__post_init__()
-    rep = register_project(args.project, config=cfg, force_from=args.from_step, echo=print, progress=bar("register"))
+    ref = reference_cameras(args.reference, Project(args.project), say=print) if args.reference else None
+    rep = register_project(args.project, config=cfg, force_from=args.from_step, echo=print, progress=bar("register"),
+                           ground_truth=ref)
     print(f"registered {len(rep['registered'])} of {rep['photos']} photos in {rep['seconds']} s")
+    if ref:
+        print(f"against {args.reference}:")
+        for line in ground_truth_lines(rep["ground_truth"], rep["skipped"])[1:]:
+            print(line)
     for n, why in rep["skipped"].items():
         print(f"  skipped {n}: {why}")
     print(f"cameras: {Path(args.project) / 'cameras'}")

@@ -1053,6 +1053,55 @@ def _publish(project: Project, src: Path, dst: Path) -> None:
                          path=dst) from None
 
 
+def reference_cameras(path, project: Project, say=None) -> dict[str, Camera]:
+    """Reference cameras for ``register --reference``: {photo file name: Camera}.
+
+    ``path``: any camera file or folder :func:`~photoreg.formats.cameras.read_posed_cameras` reads (our
+    camera JSON or a synthetic ``ground_truth.json``, COLMAP, Metashape XML, Bundler, OpenMVS, ...), in
+    the scan's frame. A camera answers to its name, its file name and its stem; cameras that match no
+    photo of the project are named (``say``), and none matching is an error.
+    """
+    from ..formats.cameras import read_posed_cameras
+
+    path = Path(path)
+    photos = [p.name for p in project.photos()]
+    by_key: dict[str, str] = {}
+    for n in photos:
+        for k in (n, Path(n).stem):
+            by_key.setdefault(k, n)
+    out: dict[str, Camera] = {}
+    unmatched = []
+    for c in read_posed_cameras(path, image_dir=project.root / "photos"):
+        n = next((by_key[k] for k in (c.name, Path(c.name).name, Path(c.name).stem) if k in by_key), None)
+        if n is None:
+            unmatched.append(c.name)
+        else:
+            out[n] = c
+    if not out:
+        raise InputError(f"none of its {len(unmatched)} cameras names a photo of {project.root / 'photos'} "
+                         f"(first: {', '.join(unmatched[:3]) or 'none'})", path=path, field="camera names")
+    if unmatched and say is not None:
+        say(f"reference {path.name}: {len(unmatched)} camera(s) match no photo and are not compared: "
+            + ", ".join(unmatched[:5]) + (" …" if len(unmatched) > 5 else ""))
+    return out
+
+
+def ground_truth_lines(ev: dict, skipped: dict) -> list[str]:
+    """The per-photo and median errors of :func:`evaluate_against_ground_truth`, as lines to print."""
+    lines = [f"registered {ev['registered']} of {ev['total']} photos"]
+    for n, r in sorted(ev["per_image"].items()):
+        if r is None:
+            lines.append(f"  {n}: not registered ({skipped.get(n, '')})")
+        else:
+            lines.append(f"  {n}: rotation {r['rotation_deg']:.4f}°, centre {r['centre_m'] * 1000:.2f} mm, "
+                         f"focal {r['focal_rel'] * 100:.3f} %, k1 {r['k1_rel'] * 100:.1f} %")
+    m = ev["median"]
+    if m:
+        lines.append(f"median: rotation {m['rotation_deg']:.4f}°, centre {m['centre_m'] * 1000:.2f} mm, "
+                     f"focal {m['focal_rel'] * 100:.3f} %, k1 {m['k1_rel'] * 100:.1f} %")
+    return lines
+
+
 def evaluate_against_ground_truth(cameras: dict[str, Camera], gt: dict[str, Camera]) -> dict:
     """Per-photo and median rotation (°) / centre (m) / focal (relative) / k1 (relative) errors."""
     rows = {}
