@@ -48,7 +48,8 @@ def residual_histogram_png(errors: np.ndarray, path: Path, *, width: int = 360, 
 
 
 def overlay_png(photo, camera, pts3d, errors, path: Path, *, max_width: int = 640, rejected=None) -> None:
-    """Photo thumbnail with the control points projected: green < 1 px, yellow < 2 px, red beyond; ``rejected``
+    """Photo thumbnail with the control points projected: green < 1 px, yellow < 2 px, red beyond (a legend strip
+    below names the colours and counts them); ``rejected``
     ``(uv, xyz)`` manual points left out are drawn as magenta crosses at the click, joined to where the final
     camera puts their scan point."""
     import cv2
@@ -57,11 +58,14 @@ def overlay_png(photo, camera, pts3d, errors, path: Path, *, max_width: int = 64
     s = min(1.0, max_width / img.shape[1])
     thumb = cv2.resize(img, (round(img.shape[1] * s), round(img.shape[0] * s)), interpolation=cv2.INTER_AREA)
     uv = camera.project(pts3d)
+    colours = ((0, 200, 0), (0, 220, 255), (0, 0, 255))
+    counts = [0, 0, 0]
     for (u, v), e in zip(uv, errors):
         if not np.isfinite(u):
             continue
-        col = (0, 200, 0) if e < 1 else ((0, 220, 255) if e < 2 else (0, 0, 255))
-        cv2.circle(thumb, (int(round((u + 0.5) * s - 0.5)), int(round((v + 0.5) * s - 0.5))), 2, col, -1)
+        k = 0 if e < 1 else (1 if e < 2 else 2)
+        counts[k] += 1
+        cv2.circle(thumb, (int(round((u + 0.5) * s - 0.5)), int(round((v + 0.5) * s - 0.5))), 2, colours[k], -1)
     if rejected is not None and len(rejected[0]):
 
         def px(p):
@@ -71,7 +75,28 @@ def overlay_png(photo, camera, pts3d, errors, path: Path, *, max_width: int = 64
             cv2.drawMarker(thumb, px(a), (255, 0, 255), cv2.MARKER_TILTED_CROSS, 10, 2)
             if np.isfinite(b).all():
                 cv2.line(thumb, px(a), px(b), (255, 0, 255), 1, cv2.LINE_AA)
-    _imwrite(path, thumb)
+    _imwrite(path, _with_legend(thumb, counts, len(rejected[0]) if rejected is not None else 0))
+
+
+def _with_legend(thumb, counts, n_rejected: int = 0):
+    """``thumb`` with a strip below it naming the point colours (reprojection error) and their counts."""
+    import cv2
+
+    items = [((0, 200, 0), f"< 1 px: {counts[0]}"), ((0, 220, 255), f"1-2 px: {counts[1]}"),
+             ((0, 0, 255), f"> 2 px: {counts[2]}")]
+    h = 20
+    strip = np.full((h, thumb.shape[1], 3), 40, np.uint8)
+    x = 6
+    font, scale = cv2.FONT_HERSHEY_SIMPLEX, 0.4
+    for col, text in items:
+        cv2.circle(strip, (x + 3, h // 2), 4, col, -1)
+        cv2.putText(strip, text, (x + 11, h // 2 + 4), font, scale, (230, 230, 230), 1, cv2.LINE_AA)
+        x += 22 + cv2.getTextSize(text, font, scale, 1)[0][0]
+    if n_rejected:
+        cv2.drawMarker(strip, (x + 3, h // 2), (255, 0, 255), cv2.MARKER_TILTED_CROSS, 8, 2)
+        cv2.putText(strip, f"manual, left out: {n_rejected}", (x + 11, h // 2 + 4), font, scale, (230, 230, 230), 1,
+                    cv2.LINE_AA)
+    return np.vstack([thumb, strip])
 
 
 def _imwrite(path: Path, img) -> None:

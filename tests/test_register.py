@@ -478,3 +478,19 @@ def test_report_files_of_photos_sharing_a_stem_do_not_overwrite_each_other(tmp_p
     a, b = (cv2.imread(str(rd / "overlays" / f"IMG_1.{s}.png")) for s in ("jpg", "png"))
     assert a.mean() < b.mean()  # each drawn on its own photo
     assert "overlays/IMG_1.jpg.png" in html and "overlays/IMG_1.png.png" in html
+
+
+def test_overlay_has_a_legend_naming_the_colours(tmp_path):
+    """The overlays had no key to their colours: a strip below the photo now names them with the counts."""
+    import cv2
+
+    from photoreg.report import overlay_png
+
+    cam = Camera.look_at([0, 0, 0], [0, 0, 5.0], up=(0, -1, 0), width=320, height=240, f=300)
+    X = np.array([[0.0, 0.0, 5.0], [0.5, 0.2, 5.0], [-0.5, 0.3, 5.0]])
+    overlay_png(np.full((240, 320, 3), 128, np.uint8), cam, X, np.array([0.3, 1.5, 4.0]), tmp_path / "o.png")
+    img = cv2.imread(str(tmp_path / "o.png"))
+    assert img.shape == (260, 320, 3)
+    strip = img[240:].reshape(-1, 3).astype(int)
+    for col in ((0, 200, 0), (0, 220, 255), (0, 0, 255)):  # each colour's dot is in the strip
+        assert (np.abs(strip - col).sum(1) < 30).sum() >= 10, col
