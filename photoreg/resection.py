@@ -1152,6 +1152,12 @@ class LocateConfig:
     search_accept_inliers: int = 40  # stop searching once a candidate has this many inliers
     search_clearance_rel: float = 0.08  # candidates closer than this × box diagonal to the scan are dropped
     search_max_seconds: float | None = None  # stop trying candidates after this long (None: try them all)
+    #: the rounds run on the photo reduced so that neighbouring scan points land about this many pixels apart
+    #: (median at the start pose), when the photo is finer than that: a render cannot show detail the scan
+    #: does not have, and the matching's pixel sizes (templates, radii, thresholds) then mean the same on a
+    #: 6000 px photo as on a 1600 px one. None or 0: always the full resolution.
+    work_spacing_px: float | None = bounded(3.5, ge=0.0)
+    min_work_width: int = bounded(800, ge=16)  # ... but never narrower than this (px)
 
     def __post_init__(self):
         check_bounds(self)
@@ -1290,6 +1296,57 @@ def clear_of_depth_edges(render, pts, clearance: float) -> np.ndarray:
     return edge_distance(render)[ij[:, 1], ij[:, 0]] >= clearance
 
 
+def _working_scale(scan, cam: Camera, cfg: LocateConfig) -> float:
+    """The factor (≤ 1) the photo is reduced by for the locate rounds (see ``LocateConfig.work_spacing_px``)."""
+    if not cfg.work_spacing_px or cam.width <= cfg.min_work_width:
+        return 1.0
+    from .render import prepare_scan
+
+    rs = prepare_scan(scan)
+    idx = np.random.default_rng(0).choice(rs.n, min(rs.n, 50_000), replace=False)
+    c = cam.shifted(rs.offset)
+    uv, z = c.project(rs.local[idx].astype(np.float64), return_depth=True)
+    ok = (z > 0) & c.in_image(uv)
+    if ok.sum() < 100:
+        return 1.0
+    spacing_px = float(np.median(0.5 * (c.fx + c.fy) * rs.spacing[idx][ok] / z[ok]))
+    s = min(1.0, cfg.work_spacing_px / max(spacing_px, 1e-9), 1.0)
+    s = max(s, cfg.min_work_width / cam.width)
+    return 1.0 if s > 0.9 else s  # not worth a resampling
+
+
+def _reduce_image(img: np.ndarray, s: float) -> np.ndarray:
+    """``img`` reduced by ``s`` (< 1) with the pixel-centre mapping ``u' = (u + ½) s − ½`` exact in both axes
+    (``cv2.resize`` would scale each axis by its own rounded size ratio): Gaussian anti-aliasing, then an
+    affine resampling."""
+    import cv2
+
+    h, w = img.shape[:2]
+    sigma = 0.5 * math.sqrt(max(1.0 / (s * s) - 1.0, 0.0))
+    src = cv2.GaussianBlur(img, (0, 0), sigma) if sigma > 0.1 else img
+    M = np.array([[s, 0.0, 0.5 * s - 0.5], [0.0, s, 0.5 * s - 0.5]])
+    return cv2.warpAffine(src, M, (max(1, int(w * s)), max(1, int(h * s))), flags=cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_REPLICATE)
+
+
+def _scale_camera(cam: Camera, s: float, width: int, height: int) -> Camera:
+    """``cam`` for its image scaled by ``s`` (pixel centres: ``u' = (u + ½) s − ½``), of size width × height."""
+    return cam.copy(width=width, height=height, fx=cam.fx * s, fy=cam.fy * s, cx=(cam.cx + 0.5) * s - 0.5,
+                    cy=(cam.cy + 0.5) * s - 0.5)
+
+
+def _unscale_resection(r: Resection, s: float, size: tuple[int, int]) -> Resection:
+    """A resection made on the photo reduced by ``s``, at full resolution (``size``): camera, correspondences,
+    residuals and RMSE in full-resolution pixels."""
+    cam = _scale_camera(r.camera, 1.0 / s, *size)
+    p2 = None if r.points2d is None else (np.asarray(r.points2d, np.float64) + 0.5) / s - 0.5
+    res = np.asarray(r.residuals, np.float64) / s
+    inl = np.asarray(r.inliers, bool)
+    rmse = float(np.sqrt(np.mean(res[inl] ** 2))) if inl.any() else r.rmse_px / s
+    return dataclasses.replace(r, camera=cam, points2d=p2, residuals=res, rmse_px=rmse,
+                               std_focal_px=r.std_focal_px / s, report={**r.report, "working_scale": s})
+
+
 def _pixel_motion(a: Camera, b: Camera, X) -> float:
     ua, ub = a.project(X), b.project(X)
     d = np.linalg.norm(ua - ub, axis=1)
@@ -1363,6 +1420,15 @@ def locate_photo(photo, scan, *, init: Camera | None = None, intrinsics: Camera 
     if intrinsics is not None and init is None:  # known intrinsics, estimated pose
         cam = intrinsics.with_pose(cam.R, cam.t)
     known = init is not None or intrinsics is not None
+    full_size = (W, H)
+    s_work = _working_scale(scan, cam, cfg)
+    if s_work < 1.0:  # the rounds on the reduced photo; the result goes back to full resolution below
+        gray = _reduce_image(gray, s_work)
+        H, W = gray.shape[:2]
+        cam = _scale_camera(cam, s_work, W, H)
+        rep["working_scale"] = s_work
+        log.info("locate: the scan's points are %.1f px apart in the %d×%d photo: rounds at %d×%d (×%.3f)",
+                 cfg.work_spacing_px / s_work, full_size[0], full_size[1], W, H, s_work)
     mcfg = cfg.match if cfg.match is not None else MatchConfig.preset("render", verify="none")
     gcfg = cfg.guided_match if cfg.guided_match is not None else MatchConfig.preset("render_locate", verify="none")
     result = None
@@ -1427,6 +1493,8 @@ def locate_photo(photo, scan, *, init: Camera | None = None, intrinsics: Camera 
             break
     else:
         rep["converged"] = False
+    if s_work < 1.0 and result is not r0:
+        result = _unscale_resection(result, s_work, full_size)
     if r0 is not None and result is not r0:
         # features that pass their own checks but contradict the control points (wrong matches that happen
         # to agree with each other) lose to the points the user gave

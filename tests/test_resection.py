@@ -373,6 +373,27 @@ def test_locate_photo_from_a_pose_10_degrees_30_cm_off(grotto):
     assert r.rmse_px < 0.5 and r.n_inliers > 500 and r.n_inliers > 0.95 * len(r.inliers)
 
 
+def test_a_photo_much_finer_than_the_scan_is_located_at_the_scans_resolution(grotto):
+    """A 3200×2400 photo of the 0.4° scan: neighbouring scan points land ~13 px apart. Located at full
+    resolution, the renders show no detail at the matcher's pixel sizes: from 0.3° / 1 cm off it ended
+    0.55° / 3.3 cm off with 14 inliers in 50 s (and on the full grotto's 6000×4500 photos, 0.42° / 5.8 cm,
+    39 inliers, 228 s). The rounds now run on the photo reduced to ~3.5 px between points (measured:
+    0.012°, 0.5 mm, 724 inliers, 3.9 s), and the result comes back in full-resolution pixels."""
+    i = 2
+    gt4 = grotto.cameras[i].scaled(4.0)
+    photo = grotto.render_photo(gt4)
+    init = _perturbed(gt4, 0.3, 0.01, i)
+    r = locate_photo(photo, grotto.scan, init=init, config=CALIBRATED)
+    s = r.report["locate"]["working_scale"]
+    assert 0.15 < s < 0.4 and r.camera.size == gt4.size
+    dr, dc = r.camera.pose_error(gt4)
+    assert dr < 0.03 and dc < 0.005, (dr, dc)
+    assert r.n_inliers > 300
+    # the correspondences are in the photo's own pixels: the full-resolution camera reprojects them
+    e = reprojection_errors(r.camera, r.points2d[r.inliers], r.points3d[r.inliers])
+    assert abs(float(np.sqrt(np.mean(e ** 2))) - r.rmse_px) < 1e-6 and r.rmse_px < 3.0
+
+
 def test_locate_photo_without_a_pose_by_search(grotto):
     i = 2
     gt = grotto.cameras[i]
