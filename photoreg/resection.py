@@ -1296,10 +1296,11 @@ def clear_of_depth_edges(render, pts, clearance: float) -> np.ndarray:
     return edge_distance(render)[ij[:, 1], ij[:, 0]] >= clearance
 
 
-def _working_scale(scan, cam: Camera, cfg: LocateConfig) -> float:
-    """The factor (≤ 1) the photo is reduced by for the locate rounds (see ``LocateConfig.work_spacing_px``)."""
+def _working_scale(scan, cam: Camera, cfg: LocateConfig) -> tuple[float, float]:
+    """(factor ≤ 1 the photo is reduced by for the locate rounds, median spacing of the scan's points in the
+    photo (px; NaN when not measured)): see ``LocateConfig.work_spacing_px``."""
     if not cfg.work_spacing_px or cam.width <= cfg.min_work_width:
-        return 1.0
+        return 1.0, math.nan
     from .render import prepare_scan
 
     rs = prepare_scan(scan)
@@ -1308,11 +1309,11 @@ def _working_scale(scan, cam: Camera, cfg: LocateConfig) -> float:
     uv, z = c.project(rs.local[idx].astype(np.float64), return_depth=True)
     ok = (z > 0) & c.in_image(uv)
     if ok.sum() < 100:
-        return 1.0
+        return 1.0, math.nan
     spacing_px = float(np.median(0.5 * (c.fx + c.fy) * rs.spacing[idx][ok] / z[ok]))
-    s = min(1.0, cfg.work_spacing_px / max(spacing_px, 1e-9), 1.0)
+    s = min(1.0, cfg.work_spacing_px / max(spacing_px, 1e-9))
     s = max(s, cfg.min_work_width / cam.width)
-    return 1.0 if s > 0.9 else s  # not worth a resampling
+    return (1.0 if s > 0.9 else s), spacing_px  # above 0.9: not worth a resampling
 
 
 def _reduce_image(img: np.ndarray, s: float) -> np.ndarray:
@@ -1421,14 +1422,14 @@ def locate_photo(photo, scan, *, init: Camera | None = None, intrinsics: Camera 
         cam = intrinsics.with_pose(cam.R, cam.t)
     known = init is not None or intrinsics is not None
     full_size = (W, H)
-    s_work = _working_scale(scan, cam, cfg)
+    s_work, spacing_px = _working_scale(scan, cam, cfg)
     if s_work < 1.0:  # the rounds on the reduced photo; the result goes back to full resolution below
         gray = _reduce_image(gray, s_work)
         H, W = gray.shape[:2]
         cam = _scale_camera(cam, s_work, W, H)
         rep["working_scale"] = s_work
         log.info("locate: the scan's points are %.1f px apart in the %d×%d photo: rounds at %d×%d (×%.3f)",
-                 cfg.work_spacing_px / s_work, full_size[0], full_size[1], W, H, s_work)
+                 spacing_px, full_size[0], full_size[1], W, H, s_work)
     mcfg = cfg.match if cfg.match is not None else MatchConfig.preset("render", verify="none")
     gcfg = cfg.guided_match if cfg.guided_match is not None else MatchConfig.preset("render_locate", verify="none")
     result = None
