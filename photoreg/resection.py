@@ -1330,16 +1330,10 @@ def _reduce_image(img: np.ndarray, s: float) -> np.ndarray:
                           borderMode=cv2.BORDER_REPLICATE)
 
 
-def _scale_camera(cam: Camera, s: float, width: int, height: int) -> Camera:
-    """``cam`` for its image scaled by ``s`` (pixel centres: ``u' = (u + ½) s − ½``), of size width × height."""
-    return cam.copy(width=width, height=height, fx=cam.fx * s, fy=cam.fy * s, cx=(cam.cx + 0.5) * s - 0.5,
-                    cy=(cam.cy + 0.5) * s - 0.5)
-
-
 def _unscale_resection(r: Resection, s: float, size: tuple[int, int]) -> Resection:
     """A resection made on the photo reduced by ``s``, at full resolution (``size``): camera, correspondences,
     residuals and RMSE in full-resolution pixels."""
-    cam = _scale_camera(r.camera, 1.0 / s, *size)
+    cam = r.camera.scaled(1.0 / s).copy(width=size[0], height=size[1])
     p2 = None if r.points2d is None else (np.asarray(r.points2d, np.float64) + 0.5) / s - 0.5
     res = np.asarray(r.residuals, np.float64) / s
     inl = np.asarray(r.inliers, bool)
@@ -1426,7 +1420,7 @@ def locate_photo(photo, scan, *, init: Camera | None = None, intrinsics: Camera 
     if s_work < 1.0:  # the rounds on the reduced photo; the result goes back to full resolution below
         gray = _reduce_image(gray, s_work)
         H, W = gray.shape[:2]
-        cam = _scale_camera(cam, s_work, W, H)
+        cam = cam.scaled(s_work).copy(width=W, height=H)  # the pixel-centre mapping of _reduce_image
         rep["working_scale"] = s_work
         log.info("locate: the scan's points are %.1f px apart in the %d×%d photo: rounds at %d×%d (×%.3f)",
                  spacing_px, full_size[0], full_size[1], W, H, s_work)
