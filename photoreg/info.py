@@ -55,12 +55,15 @@ def describe(path) -> dict:
         raise InputError(f"scan readers unavailable: {e}", path=path) from None
     scans = load_scans(path)
     out = {"type": "scan", "scans": len(scans), "points": int(sum(len(s) for s in scans))}
+    ims = list_scan_images(path) if detect_scan_format(path) == "e57" else []  # an E57 may hold images only
+    if not out["points"] and not ims:
+        held = f"{len(scans)} scan(s) of 0 points" if scans else "no scans"
+        raise InputError(f"the file holds no points ({held}); nothing to describe (was it exported empty?)",
+                         path=path, field="points")
     for i, s in enumerate(scans):
         out[f"scan {i}"] = s.summary()
-    if detect_scan_format(path) == "e57":  # embedded images2D (an E57 may hold images only)
-        ims = list_scan_images(path)
-        if ims:
-            out["images"] = [f"{im.name}: {im.kind} {im.width}×{im.height}" for im in ims]
+    if ims:
+        out["images"] = [f"{im.name}: {im.kind} {im.width}×{im.height}" for im in ims]
     return out
 
 

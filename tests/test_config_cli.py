@@ -117,6 +117,23 @@ def test_cli_info_lists_embedded_e57_images(shared_data):
     assert r.returncode == 0 and "scans: 0" in r.stdout and r.stdout.count("pinhole") == 3, r.stdout + r.stderr
 
 
+def test_cli_info_refuses_scan_files_without_points(tmp_path, shared_data):
+    """A PLY whose vertex element has 0 rows, a PTS with a header only, libE57Format's ZeroPoints.e57 (one scan
+    of 0 points) and empty.e57 (no data3D) exit 2 naming the file and saying it holds no points; an E57 with
+    embedded images only is still described (test above)."""
+    ply = tmp_path / "nothing.ply"
+    ply.write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\n"
+                   "property float z\nend_header\n")
+    pts = tmp_path / "nothing.pts"
+    pts.write_text("# x y z intensity\n")
+    files = [ply, pts] + [f for f in (shared_data / "scans/e57/self/ZeroPoints.e57",
+                                      shared_data / "scans/e57/self/empty.e57") if f.is_file()]
+    for f in files:
+        r = _cli("info", str(f))
+        assert r.returncode == 2 and str(f) in r.stderr and "holds no points" in r.stderr, (f, r.stdout, r.stderr)
+        assert "Traceback" not in r.stderr and "type: scan" not in r.stdout
+
+
 def test_shipped_configs_are_valid():
     from pathlib import Path
 
