@@ -823,3 +823,37 @@ def test_camera_json_tolerates_float_noise_in_r_and_names_a_bad_list_entry(tmp_p
     assert "entry 1 is 5" in str(e.value) and e.value.field == "cameras[1]" and "cams.json" in str(e.value)
     p.write_text(json.dumps([_cam_dict(R=np.round(R, 6).tolist())]))  # 6 decimals: RᵀR − I ≈ 1e-6
     assert np.allclose(read_camera_file(p).R, R, atol=1e-6)
+
+
+def test_image_size_refuses_truncated_and_undecodable_photos(tmp_path, shared_data):
+    """image_size (the size of the photos beside a bundle.out, a nerfstudio / MVS-Texturing scene, ...) read the
+    header with Pillow and fell back to OpenCV on any exception: a cut-off copy whose header survived gave its size
+    silently. Now a truncated JPEG (Strecha fountain-P11, 3072×2048) or PNG (Middlebury templeSR0001, 640×480) at any
+    cut raises InputError naming the copy; the intact files and a Radiance .hdr (no Pillow reader: OpenCV) are
+    measured."""
+    import cv2
+
+    from photoreg.formats.cameras import image_size
+
+    photos = [shared_data / "sfm/strecha/fountain-P11/images/0000.jpg",
+              shared_data / "sfm/middlebury/templeSparseRing/templeSR0001.png"]
+    for src in photos:
+        if not src.is_file():
+            pytest.skip(f"{src} not found")
+        data = src.read_bytes()
+        h, w = cv2.imread(str(src), cv2.IMREAD_UNCHANGED).shape[:2]
+        assert image_size(src) == (w, h) and (w, h) in ((3072, 2048), (640, 480))
+        for cut in (len(data) // 2, len(data) - 300, 200):
+            bad = tmp_path / f"cut{cut}{src.suffix}"
+            bad.write_bytes(data[:cut])
+            with pytest.raises(InputError, match="truncated") as ei:
+                image_size(bad)
+            assert str(bad) in str(ei.value)
+    junk = tmp_path / "junk.jpg"
+    junk.write_bytes(b"this is not an image" * 20)
+    with pytest.raises(InputError, match="cannot decode") as ei:
+        image_size(junk)
+    assert str(junk) in str(ei.value)
+    hdr = tmp_path / "radiance.hdr"
+    cv2.imwrite(str(hdr), np.ones((30, 40, 3), np.float32))
+    assert image_size(hdr) == (40, 30)

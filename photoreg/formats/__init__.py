@@ -21,7 +21,7 @@ from ..errors import InputError
 from ..scan import Scan, ScanImage
 
 __all__ = ["load_scan", "load_scans", "list_scan_images", "detect_scan_format", "merge_scans", "read_image",
-           "image_problem", "exif_orientation",
+           "read_image_bytes", "image_problem", "exif_orientation",
            "SCAN_FORMATS", "SCAN_SUFFIXES"]
 
 log = logging.getLogger(__name__)
@@ -119,17 +119,7 @@ def read_image(path, what: str = "image", flags: int | None = None):
     import numpy as np
 
     path = Path(path)
-    if path.is_dir():
-        raise InputError(f"{what} is a folder, not an image file", path=path)
-    if not path.is_file():
-        raise InputError(f"{what} not found", path=path)
-    try:
-        data = path.read_bytes()
-    except OSError as e:
-        raise InputError(f"cannot read {what}: {e.strerror or e}", path=path) from None
-    why = image_problem(data)
-    if why is not None:
-        raise InputError(f"{what}: {why}", path=path)
+    data = read_image_bytes(path, what)
     if flags is None or flags == cv2.IMREAD_UNCHANGED:
         flags = cv2.IMREAD_UNCHANGED  # never applies the orientation
     else:
@@ -145,6 +135,24 @@ def read_image(path, what: str = "image", flags: int | None = None):
     if img is None:
         raise InputError(f"cannot decode {what} (not an image OpenCV can read?)", path=path)
     return img
+
+
+def read_image_bytes(path, what: str = "image") -> bytes:
+    """The bytes of an image file; a folder, a missing, unreadable, empty or truncated file raises :class:`InputError`
+    naming it (:func:`image_problem`)."""
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{what} is a folder, not an image file", path=path)
+    if not path.is_file():
+        raise InputError(f"{what} not found", path=path)
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise InputError(f"cannot read {what}: {e.strerror or e}", path=path) from None
+    why = image_problem(data)
+    if why is not None:
+        raise InputError(f"{what}: {why}", path=path)
+    return data
 
 
 #: EXIF Orientation → the operation that gives back the stored pixels from the image a viewer shows

@@ -109,20 +109,24 @@ def located(path, where: str = ""):
 
 
 def image_size(path) -> tuple[int, int]:
-    """(width, height) of an image file, reading only its header where possible."""
+    """(width, height) of an image file, decoding only its header where Pillow reads the format (OpenCV decodes the
+    rest). A missing, empty or truncated file raises :class:`InputError` naming it, even where its header is intact
+    (:func:`~photoreg.formats.read_image_bytes`, the check :func:`~photoreg.formats.read_image` makes)."""
+    import io
+
+    from PIL import Image
+
+    from . import read_image, read_image_bytes
+
     path = Path(path)
+    what = "image (to find its size)"
+    data = read_image_bytes(path, what)
     try:
-        from PIL import Image
-
-        with Image.open(path) as im:
+        with Image.open(io.BytesIO(data)) as im:
             return int(im.size[0]), int(im.size[1])
-    except ImportError:  # pragma: no cover - Pillow comes with scikit-image
+    except (OSError, ValueError, Image.DecompressionBombError):  # a format Pillow lacks (Radiance .hdr, ...)
         pass
-    except Exception:  # noqa: BLE001 - fall back to OpenCV for formats Pillow lacks
-        pass
-    from . import read_image  # names the file and what is wrong with it (missing, empty, truncated, not an image)
-
-    img = read_image(path, "image (to find its size)")
+    img = read_image(path, what)  # OpenCV; names the file where it cannot decode it either
     return int(img.shape[1]), int(img.shape[0])
 
 
