@@ -281,7 +281,7 @@ def _read_obj(path: Path) -> Mesh:
     v, vt, vn, faces, fuv, fmat = [], [], [], [], [], []
     materials: dict[str, int] = {}
     textures: list = []
-    mtl_maps: dict[str, tuple[Path, int, str]] = {}
+    mtl_maps: dict[str, tuple[Path, int, str | None, list[float] | None]] = {}
     lost_textures = False
     current = -1
     base = path.parent
@@ -323,11 +323,13 @@ def _read_obj(path: Path) -> Mesh:
                     materials[name] = len(materials)
                     tex = mtl_maps.get(name)
                     img = None
-                    if tex is not None:
+                    if tex is not None and tex[2] is not None:
                         img = _read_texture(tex, name, base)
                         lost_textures |= img is None
                         if img is not None and img.ndim == 3:
                             img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB if img.shape[2] == 3 else cv2.COLOR_BGRA2RGBA)
+                    elif tex is not None and tex[3] is not None:  # a plain colour: a 1×1 page of it
+                        img = np.full((1, 1, 3), np.round(np.clip(tex[3], 0, 1) * 255), np.uint8)
                     textures.append(img)
                 current = materials[name]
         except (ValueError, IndexError):
@@ -345,16 +347,21 @@ def _read_obj(path: Path) -> Mesh:
         log.warning("%s: read without its textures (a material library or texture image is missing or unreadable, "
                     "see above)", path)
         textures = []
+    elif any(t is None for t in textures):  # materials with neither map_Kd nor Kd (or not in the MTL): no texture
+        if any(t is not None for t in textures):
+            log.warning("%s: read without its textures (material(s) %s have no map_Kd or Kd colour)", path,
+                        ", ".join(repr(m) for m, k in materials.items() if textures[k] is None))
+        textures = []
     return Mesh(np.asarray(v, dtype=np.float64), faces_a, uvs=uvs, face_uvs=face_uvs, face_material=fm,
                 textures=textures, source=str(path))
 
 
-def _read_texture(tex: tuple[Path, int, str], material: str, base: Path):
+def _read_texture(tex: tuple, material: str, base: Path):
     """The image a material's ``map_Kd`` names, or None (with a warning naming the MTL, its line, the material and
     the image) when it is missing or unreadable: the mesh is then read without textures, its geometry is usable."""
     from .formats import read_image
 
-    mtl, ln, image = tex
+    mtl, ln, image = tex[:3]
     try:
         return read_image(base / image, "texture image")
     except InputError as e:
@@ -362,10 +369,10 @@ def _read_texture(tex: tuple[Path, int, str], material: str, base: Path):
         return None
 
 
-def _read_mtl(path: Path, obj: Path, obj_line: int) -> dict[str, tuple[Path, int, str]] | None:
-    """material → (MTL file, line, image named by its ``map_Kd``); None, with a warning, when the MTL is missing
-    or unreadable (the mesh is read without its textures)."""
-    out: dict[str, tuple[Path, int, str]] = {}
+def _read_mtl(path: Path, obj: Path, obj_line: int) -> dict[str, tuple] | None:
+    """material → (MTL file, line, image named by its ``map_Kd`` or None, ``Kd`` colour r, g, b in 0..1 or None); None,
+    with a warning, when the MTL is missing or unreadable (the mesh is read without its textures)."""
+    out: dict[str, tuple[Path, int, str | None, list[float] | None]] = {}
     try:
         text = path.read_text(encoding="utf-8", errors="replace")
     except OSError as e:
@@ -379,8 +386,16 @@ def _read_mtl(path: Path, obj: Path, obj_line: int) -> dict[str, tuple[Path, int
             continue
         if parts[0] == "newmtl":
             name = " ".join(parts[1:])
+            out[name] = (path, ln, None, None)
         elif parts[0] == "map_Kd" and name is not None:
-            out[name] = (path, ln, _map_file(line.strip()[len("map_Kd"):]))
+            out[name] = (path, ln, _map_file(line.strip()[len("map_Kd"):]), out[name][3])
+        elif parts[0] == "Kd" and name is not None:
+            try:  # "Kd r [g b]" (g, b default to r); "Kd spectral ..." / "Kd xyz ..." are not colours we read
+                rgb = [float(x) for x in parts[1:4]]
+            except ValueError:
+                rgb = []
+            if rgb:
+                out[name] = (*out[name][:3], rgb if len(rgb) == 3 else [rgb[0]] * 3)
     return out
 
 

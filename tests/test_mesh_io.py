@@ -90,6 +90,40 @@ def test_obj_missing_or_damaged_texture_is_a_warning_and_the_mesh_reads_without_
     assert f"{p}: line 2: mtllib {mtl}: not found" in caplog.text and "read without its textures" in caplog.text
 
 
+def test_obj_material_with_only_a_kd_colour_is_a_page_of_that_colour(tmp_path, caplog):
+    """A material with a ``Kd`` colour and no ``map_Kd`` gave a None page: writing the mesh again (texture export)
+    failed inside OpenCV ('img data type = object'). Now it is a 1×1 page of the colour, so the OBJ and GLB writers
+    take it; a material with neither (or one the MTL lacks) leaves the mesh untextured, with a warning where other
+    materials had pages."""
+    import logging
+
+    from photoreg.texture.export import export_glb
+
+    rng = np.random.default_rng(4)
+    m = _textured(rng)
+    p = tmp_path / "model.obj"
+    write_mesh(p, m)
+    mtl = tmp_path / "model.mtl"
+    text = mtl.read_text()
+    mtl.write_text(text.replace("Kd 1 1 1\n", "Kd 0.8 0.1 0.1\n", 1).replace("map_Kd model_0.png\n", "", 1))
+    r = read_mesh(p)
+    assert len(r.textures) == 2 and r.textures[0].shape == (1, 1, 3) and r.textures[0].ravel().tolist() == [204, 26, 26]
+    assert np.array_equal(r.textures[1], m.textures[1]) and np.array_equal(r.face_material, np.sort(m.face_material))
+    out = tmp_path / "again" / "model.obj"
+    write_mesh(out, r)
+    back = read_mesh(out)
+    assert back.textures[0].ravel().tolist() == [204, 26, 26] and np.array_equal(back.textures[1], m.textures[1])
+    export_glb(r, tmp_path / "model.glb")
+    assert (tmp_path / "model.glb").stat().st_size > 0
+    mtl.write_text(text.replace("map_Kd model_0.png\n", "", 1).replace("Kd 1 1 1\n", "", 1))
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        r = read_mesh(p)
+    assert r.textures == [] and r.uvs is not None and "'material_0' have no map_Kd or Kd colour" in caplog.text
+    write_mesh(tmp_path / "plain.obj", r)  # untextured: geometry only
+    assert read_mesh(tmp_path / "plain.obj").n_faces == m.n_faces
+
+
 def test_obj_texture_names_with_spaces_and_map_options(tmp_path):
     """``map_Kd`` took its last token as the file: 'my texture.png' (and a name after options such as
     '-s 1 1 1') lost its first part and the page was missing. The options are skipped and the rest is the name."""
