@@ -1007,7 +1007,8 @@ def read_control_points(path, *, labels: bool = False):
                                                    skipinitialspace=True))]
     if delim != ",":
         rows = [(i, [v.replace(",", ".") for v in r]) for i, r in rows]
-    rows = [(i, r[:-1] if r and r[-1] == "" else r) for i, r in rows]  # a trailing separator
+    trailing = {i for i, r in rows if r and r[-1] == ""}
+    rows = [(i, r[:-1] if i in trailing else r) for i, r in rows]  # a trailing separator
     if not rows:
         raise InputError("no control points (expected CSV columns u,v,X,Y,Z)", path=path)
     cols = [0, 1, 2, 3, 4]
@@ -1030,20 +1031,23 @@ def read_control_points(path, *, labels: bool = False):
                              "such as name,u,v,X,Y,Z", path=path) from None
         cols = [head.index(w) for w in want]
         name_col = next((head.index(k) for k in ("name", "id", "label", "point") if k in head), None)
-        width, of = len(head), "the header has"
+        width, of, columns = len(head), "the header has", ",".join(rows[0][1])
         rows = rows[1:]
     elif len(rows[0][1]) != 5:
         raise InputError(f"line {rows[0][0]}: {len(rows[0][1])} numbers without a header; which are u,v,X,Y,Z is "
                          "ambiguous: add a header such as id,u,v,X,Y,Z", path=path)
     else:
-        width, of = 5, "the first row has"
+        width, of, columns = 5, "the first row has", "u,v,X,Y,Z"
     if not rows:
         raise InputError("no control points: the file has a header only (expected rows u,v,X,Y,Z)", path=path)
     data, names = [], []
     for i, r in rows:
-        if len(r) > width:  # e.g. decimal commas in a comma-separated file: every number split in two
-            hint = " (decimal commas? use a point as the decimal separator)" if delim == "," else ""
-            raise InputError(f"line {i}: {len(r)} fields, {of} {width}{hint}", path=path, field="control_points")
+        if len(r) == width - 1 and i in trailing:  # its last field is empty (a spreadsheet's empty name cell)
+            r = [*r, ""]
+        if len(r) != width:  # more: e.g. decimal commas in a comma-separated file (every number split in two)
+            hint = " (decimal commas? use a point as the decimal separator)" if len(r) > width and delim == "," else ""
+            raise InputError(f"line {i}: {len(r)} fields, {of} {width}{hint}; expected columns {columns}", path=path,
+                             field="control_points")
         try:
             vals = [float(r[c]) for c in cols]
         except (ValueError, IndexError):

@@ -499,6 +499,14 @@ def test_manual_points_outside_image_vertex_and_duplicates(tmp_path):
     p.write_text("# manual points\nname,vertex,u,v\n\nA,3,50.5,60\nB,4,100,5,200,25\n")
     with pytest.raises(InputError, match=r"line 5: 6 fields, the header has 4 \(decimal commas"):
         read_control_points(p)
+    # a row cut short: "None is not a number" without a line, or read silently when the optional "check" was cut
+    for text, line, n in (("name,x,y,z,u,v,check\nA,0.5,0,0.5,50,50,0\nB,1,-0.5,1,100,250\n", 3, 6),
+                          ("name,vertex,u,v\nA,3,50.5,60\n\nB,4,100\n", 4, 3)):
+        p.write_text(text)
+        header = text.split("\n")[0]
+        with pytest.raises(InputError, match=rf"cp.csv: \[control_points\] line {line}: {n} fields, the header has "
+                                             rf"{header.count(',') + 1}; expected columns {header}$"):
+            read_control_points(p)
     j = tmp_path / "cp.json"
     j.write_text(json.dumps({"plane": ["v0", "v1", "v2"], "points": [{"vertex": 1, "mosaic": [3, 4]}]}))
     pts, plane = read_control_points(j)

@@ -551,6 +551,28 @@ def test_control_point_csv_with_decimal_commas_in_a_comma_file_is_refused(tmp_pa
         read_control_points(p)
 
 
+def test_control_point_csv_rows_with_too_few_fields_are_refused(tmp_path):
+    """A row cut short (a missing value) was refused only as 'expected 5 numbers' where u..Z were short, and read
+    silently where an optional column (a trailing name) was the one missing. Every row with fewer fields than the
+    header (or the first row) is refused, naming the file, the line and the expected columns."""
+    from photoreg.resection import read_control_points
+
+    p = tmp_path / "cp.csv"
+    for text, line, width, columns in (
+            ("u,v,X,Y,Z,name\n1,2,3,4,5,a\n# note\n1,2,3,4,5\n", 4, "5 fields, the header has 6", "u,v,X,Y,Z,name"),
+            ("name;u;v;X;Y;Z\na;1;2;3;4;5\nb;1;2;3;4\n", 3, "5 fields, the header has 6", "name,u,v,X,Y,Z"),
+            ("1 2 3 4 5\n1 2 3\n", 2, "3 fields, the first row has 5", "u,v,X,Y,Z")):
+        p.write_text(text)
+        with pytest.raises(InputError) as ei:
+            read_control_points(p)
+        assert ei.value.path == str(p) and ei.value.field == "control_points"
+        assert f"line {line}: {width}; expected columns {columns}" in str(ei.value), str(ei.value)
+    p.write_text("name,u,v,X,Y,Z\na,1,2,3,4,5\n,1,2,3,4,5\n")  # empty names are fields, labelled by their line
+    assert read_control_points(p, labels=True)[2] == ["a", "line 3"]
+    p.write_text("u,v,X,Y,Z,name\n1,2,3,4,5,a\n1,2,3,4,5,\n")  # an empty last cell, as spreadsheets write it
+    assert read_control_points(p, labels=True)[2] == ["a", "line 3"]
+
+
 def test_locate_refuses_control_points_outside_the_photo(tmp_path, capsys):
     """register refused a click outside the photo, locate accepted it silently (the same check now)."""
     import cv2

@@ -579,16 +579,21 @@ def read_control_points(path) -> tuple[list[ManualPoint], list | None]:
         rd = csv.DictReader(lines, dialect=dialect)
         if rd.fieldnames is None:
             raise InputError("no header line (expected e.g. 'name,x,y,z,u,v' or 'name,vertex,u,v')", path=path)
-        rd.fieldnames = [f.strip().lower() for f in rd.fieldnames]
+        header = [f.strip() for f in rd.fieldnames]
+        rd.fieldnames = [f.lower() for f in header]
         alias = {"mosaic_x": "u", "mosaic_y": "v", "px": "u", "py": "v", "vertex_id": "vertex", "id": "name"}
         rd.fieldnames = [alias.get(f, f) for f in rd.fieldnames]
         entries = []
         for r in rd:
-            if r.get(None):  # more fields than the header: e.g. decimal commas in a comma-separated file
-                hint = " (decimal commas? use a point as the decimal separator)" if dialect.delimiter == "," else ""
-                n = len(rd.fieldnames) + len(r[None])
+            # more fields than the header (e.g. decimal commas in a comma-separated file), or fewer (DictReader
+            # fills the missing ones with None): a cut-off row
+            n = len(rd.fieldnames) + len(r.get(None) or ()) - sum(v is None for k, v in r.items() if k is not None)
+            if n != len(rd.fieldnames):
+                hint = (" (decimal commas? use a point as the decimal separator)"
+                        if n > len(rd.fieldnames) and dialect.delimiter == "," else "")
                 raise InputError(f"line {numbered[rd.line_num - 1][0]}: {n} fields, the header has "
-                                 f"{len(rd.fieldnames)}{hint}", path=path, field="control_points")
+                                 f"{len(rd.fieldnames)}{hint}; expected columns {dialect.delimiter.join(header)}",
+                                 path=path, field="control_points")
             entries.append({k: (v.strip() if isinstance(v, str) else v) for k, v in r.items() if k})
         if dialect.delimiter != ",":  # semicolon / tab files (European locales) may use decimal commas
             entries = [{k: (v.replace(",", ".") if isinstance(v, str) and k != "name" else v) for k, v in e.items()}
