@@ -413,7 +413,10 @@ def test_one_photo_with_manual_points_carries_the_whole_model(unlike_grotto, tmp
     search one by one (11 minutes on the 12-photo scene) and 1 of 12 was registered.
 
     Measured on the 12-photo scene (12 clicks on IMG_0007, one wrong): 12/12, median 0.061° / 3.7 mm, 44 s
-    after SfM."""
+    after SfM.
+
+    The control step used to locate the seed a second time from the same photo, points, intrinsics and attribute
+    (the same camera again, 4 of the 37 s here); it reuses the seed's result."""
     from photoreg.pipeline.register import RegisterConfig, register_project
 
     root = tmp_path / "one"
@@ -425,6 +428,10 @@ def test_one_photo_with_manual_points_carries_the_whole_model(unlike_grotto, tmp
     ev = rep["ground_truth"]
     assert ev["registered"] == N_PHOTOS, rep["skipped"]
     assert ev["median"]["rotation_deg"] < 0.15 and ev["median"]["centre_m"] < 0.01, ev["median"]
+    seeds = json.loads((root / "work" / "02_seeds" / "seeds.json").read_text())["located"]
+    control = json.loads((root / "work" / "04_control" / "control.json").read_text())
+    assert [n for n, r in control["report"].items() if r.get("seed_reused")] == ["IMG_0004.jpg"], control["report"]
+    assert control["located"]["IMG_0004.jpg"]["camera"] == seeds["IMG_0004.jpg"]["camera"]
 
 
 def test_report_overlay_of_an_unreadable_photo_is_a_warning(tmp_path, caplog):

@@ -261,6 +261,13 @@ def _locate_config(cfg: RegisterConfig, attribute: str = "intensity"):
                         attribute=attribute)
 
 
+def _same_intrinsics(a: Camera | None, b: Camera | None) -> bool:
+    """Whether two cameras (or None) give locate_photo the same intrinsics (size, K, distortion; poses aside)."""
+    if a is None or b is None:
+        return a is b
+    return (a.width, a.height) == (b.width, b.height) and np.array_equal(a.K, b.K) and np.array_equal(a.dist, b.dist)
+
+
 def _resection_record(res) -> dict:
     return {"camera": res.camera.to_dict(), "n_inliers": int(res.n_inliers), "n_matches": int(len(res.inliers)),
             "rmse_px": float(res.rmse_px), "method": res.method, "planar": bool(res.planar),
@@ -389,6 +396,10 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
     cfg_d["attribute"] = _attribute  # what "auto" resolved to: the steps from the seeds on depend on it
 
     # ---- 02 seeds
+    # this run's seeds located from manual control points: photo → (intrinsics given, attribute, Resection); step 04
+    # would repeat the same call (photo, points, intrinsics, attribute) and reuses it instead
+    seed_by_points: dict = {}
+
     def step_seeds(tmp: Path) -> dict:
         from ..resection import locate_photo
 
@@ -447,6 +458,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                     tried[name] = f"manual control points: {e}"
                     say(f"  {name}: {tried[name]}")
                     continue
+                seed_by_points[name] = (intr, res.report["locate"]["attribute"], res)
             else:
                 say(f"locating seed {name} against the scan ({'station panorama' if use_station else 'search'})")
                 try:
@@ -533,8 +545,12 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                 continue
             img = _read_photo(project.root / "photos" / name)
             mcp = manual.get(name)
+            seed = seed_by_points.get(name)
             try:
-                if mcp is not None:  # the user's points first: features from their pose, or the points alone
+                if mcp is not None and seed is not None and seed[1] == _attribute and _same_intrinsics(seed[0], init):
+                    res = seed[2]  # located in step 02 from the same points, intrinsics and attribute
+                    say(f"  {name}: the seed's location from its control points is reused")
+                elif mcp is not None:  # the user's points first: features from their pose, or the points alone
                     res = locate_photo(img, sc, intrinsics=init, mesh=mesh(), control_points=mcp,
                                        config=_locate_config(cfg, _attribute))
                 elif init is not None:
@@ -571,7 +587,8 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                 uv, X = np.concatenate([uv, mcp[0][ok]]), np.concatenate([X, mcp[1][ok]])
             np.savez_compressed(tmp / f"{name}.npz", uv=uv, xyz=X, **extra)
             out[name] = _resection_record(res)
-            rep[name] = {"ok": True, "control": int(len(uv)), "rmse_px": float(res.rmse_px)}
+            rep[name] = {"ok": True, "control": int(len(uv)), "rmse_px": float(res.rmse_px),
+                         **({"seed_reused": True} if seed is not None and res is seed[2] else {})}
             if mcp is not None:
                 lab = manual_labels[name][1]
                 rejected = [f"{lab[k]} ({e[k]:.1f} px)" for k in np.flatnonzero(~ok)]
