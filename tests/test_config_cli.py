@@ -401,6 +401,36 @@ def test_register_refuses_two_scan_files_and_a_damaged_one_before_sfm(tmp_path, 
     assert r.returncode == 2 and "2 scan files" in r.stderr, r.stderr
 
 
+def test_project_scan_is_any_file_the_scan_readers_take(tmp_path, shared_data):
+    """A KITTI velodyne .bin (KITTI, CC BY-NC-SA 3.0) or a PDAL PTS renamed .txt in scan/ was refused ("project has
+    no scan") though info/render/load_scan read them; a README.txt beside the scan is not a second scan file, two
+    point files are."""
+    import shutil
+
+    from photoreg.formats import load_scan
+    from photoreg.pipeline import Project
+
+    velo = shared_data / "lidar_camera/kitti/velodyne/000000.bin"
+    pts = shared_data / "scans/pts/test.pts"
+    proj = Project(tmp_path / "p")
+    (proj.root / "scan").mkdir(parents=True)
+    shutil.copy(velo, proj.root / "scan" / "000000.bin")
+    (proj.root / "scan" / "README.txt").write_text("Velodyne HDL-64, frame 0 of the KITTI object set.\n")
+    assert proj.scan_path() == proj.root / "scan" / "000000.bin"
+    assert len(load_scan(proj.scan_path())) == velo.stat().st_size // 16  # float32 x, y, z, reflectance
+    (proj.root / "scan" / "000000.bin").unlink()
+    shutil.copy(pts, proj.root / "scan" / "site.txt")
+    assert proj.scan_path() == proj.root / "scan" / "site.txt"
+    assert len(load_scan(proj.scan_path())) == len(load_scan(pts)) > 0
+    shutil.copy(velo, proj.root / "scan" / "000000.bin")
+    with pytest.raises(InputError, match=r"2 scan files \(000000.bin, site.txt\)"):
+        proj.scan_path()
+    for f in ("000000.bin", "site.txt"):
+        (proj.root / "scan" / f).unlink()
+    with pytest.raises(InputError, match=r"project has no scan .*'\.bin'"):
+        proj.scan_path()  # README.txt alone is no scan
+
+
 def test_register_reads_a_truncated_scan_and_a_broken_mesh_before_sfm(tmp_path):
     """Both passed the format check and were read after structure from motion (minutes on a real project)."""
     import cv2

@@ -20,7 +20,8 @@ from pathlib import Path
 from ..errors import InputError
 from ..scan import Scan, ScanImage
 
-__all__ = ["load_scan", "load_scans", "list_scan_images", "detect_scan_format", "merge_scans", "read_image",
+__all__ = ["load_scan", "load_scans", "list_scan_images", "detect_scan_format", "is_scan_candidate", "merge_scans",
+           "read_image",
            "read_image_bytes", "image_problem", "exif_orientation",
            "SCAN_FORMATS", "SCAN_SUFFIXES"]
 
@@ -174,6 +175,8 @@ _SUFFIX = {".e57": "e57", ".ptx": "ptx", ".las": "las", ".laz": "las", ".ply": "
            ".xyz": "pts", ".txt": "pts", ".asc": "pts", ".csv": "pts",
            ".bin": "kitti"}
 SCAN_SUFFIXES = tuple(_SUFFIX)
+#: suffixes other text files have too (notes, a camera matrix): such a file is a point cloud only by its content
+TEXT_SUFFIXES = (".txt", ".asc", ".csv")
 _SIGNATURE = {"e57": b"ASTM-E57", "las": b"LASF", "ply": b"ply"}
 
 
@@ -218,6 +221,24 @@ def _looks_like_text_points(head: bytes) -> bool:
         if len(vals) >= 3:
             return True
     return False
+
+
+def is_scan_candidate(path) -> bool:
+    """Whether a file found in a folder (a project's ``scan/``) is one for the scan readers: one of their suffixes
+    (:data:`SCAN_SUFFIXES`), and for the generic text ones (:data:`TEXT_SUFFIXES`) lines of numbers in its first
+    4 KiB, so a README or notes file beside the scan is passed over. The file is not checked further
+    (:func:`detect_scan_format` does that)."""
+    path = Path(path)
+    suf = path.suffix.lower()
+    if path.name.startswith(".") or suf not in _SUFFIX or not path.is_file():
+        return False
+    if suf not in TEXT_SUFFIXES:
+        return True
+    try:
+        with open(path, "rb") as f:
+            return _looks_like_text_points(f.read(4096))
+    except OSError:
+        return True  # unreadable: counted, so that detect_scan_format names the problem
 
 
 def detect_scan_format(path) -> str:

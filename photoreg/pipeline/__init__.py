@@ -4,7 +4,7 @@ A project folder::
 
     PROJECT/
       photoreg.toml         optional configuration (tables per step, see configs/default.toml)
-      scan/                 the scan file(s) (E57, PTX, LAS/LAZ, PLY, PTS)
+      scan/                 the scan file: any format the scan readers take (photoreg.formats.SCAN_SUFFIXES)
       mesh/                 optional mesh of the scan (PLY/OBJ)
       photos/               the photographs (JPEG/PNG/TIFF)
       work/<NN_step>/       each step's outputs; a step is finished when its folder holds step.json
@@ -48,7 +48,6 @@ def require_folder(path, what: str, field: str | None = None) -> Path:
     if path.exists():
         raise InputError(f"is a file, where the {what} was expected", path=path, field=field)
     raise InputError(f"{what} not found", path=path, field=field)
-SCAN_SUFFIXES = {".e57", ".ptx", ".las", ".laz", ".ply", ".pts", ".xyz"}
 MESH_SUFFIXES = {".ply", ".obj"}
 
 
@@ -124,16 +123,17 @@ class Project:
         return out
 
     def scan_path(self) -> Path:
+        from ..formats import SCAN_SUFFIXES, TEXT_SUFFIXES, detect_scan_format, is_scan_candidate
+
         d = self.root / "scan"
-        files = sorted(p for p in d.iterdir() if p.suffix.lower() in SCAN_SUFFIXES) if d.is_dir() else []
+        files = sorted(p for p in d.iterdir() if is_scan_candidate(p)) if d.is_dir() else []
         if not files:
-            raise InputError(f"project has no scan (expected scan/ with one of {sorted(SCAN_SUFFIXES)})",
+            raise InputError(f"project has no scan (expected scan/ with one of {sorted(SCAN_SUFFIXES)}; "
+                             f"{'/'.join(TEXT_SUFFIXES)} files count when they hold lines of numbers)",
                              path=self.root, field="scan")
         if len(files) > 1:
             raise InputError(f"scan/ holds {len(files)} scan files ({', '.join(p.name for p in files[:5])}); a project "
                              "has one (an E57 may hold every station): keep one", path=d, field="scan")
-        from ..formats import detect_scan_format
-
         detect_scan_format(files[0])  # a damaged or mislabelled file is named now, not after SfM
         return files[0]
 
