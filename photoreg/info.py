@@ -50,16 +50,14 @@ def describe(path) -> dict:
                 "uvs": m.uvs is not None, "textures": len(m.textures),
                 "attributes": sorted(m.attributes)}
     try:
-        from .formats import detect_scan_format, list_scan_images, load_scans
+        from .formats import detect_scan_format, list_scan_images, load_scans, require_points
     except ImportError as e:  # pragma: no cover - during bootstrap
         raise InputError(f"scan readers unavailable: {e}", path=path) from None
     scans = load_scans(path)
     out = {"type": "scan", "scans": len(scans), "points": int(sum(len(s) for s in scans))}
     ims = list_scan_images(path) if detect_scan_format(path) == "e57" else []  # an E57 may hold images only
-    if not out["points"] and not ims:
-        held = f"{len(scans)} scan(s) of 0 points" if scans else "no scans"
-        raise InputError(f"the file holds no points ({held}); nothing to describe (was it exported empty?)",
-                         path=path, field="points")
+    if not ims:
+        require_points(path, scans, "nothing to describe")
     for i, s in enumerate(scans):
         out[f"scan {i}"] = s.summary()
     if ims:

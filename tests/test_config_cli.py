@@ -465,6 +465,29 @@ def test_register_reads_a_truncated_scan_and_a_broken_mesh_before_sfm(tmp_path):
     assert not (proj / "work" / "01_sfm").exists()
 
 
+def test_register_refuses_a_scan_of_no_points_before_sfm(tmp_path, shared_data):
+    """libE57Format's ZeroPoints.e57 (one scan of 0 points) passed every check and register ran structure from
+    motion, then failed with 'the scan has neither usable intensity nor colour' (exit 3); it is bad input, said
+    before any work with info's message."""
+    import shutil
+
+    import cv2
+    import numpy as np
+
+    zero = shared_data / "scans/e57/self/ZeroPoints.e57"
+    proj = tmp_path / "p"
+    (proj / "photos").mkdir(parents=True)
+    (proj / "scan").mkdir()
+    shutil.copy(zero, proj / "scan" / "ZeroPoints.e57")
+    for n in ("a.png", "b.png"):
+        cv2.imwrite(str(proj / "photos" / n), np.zeros((64, 64, 3), np.uint8))
+    r = _cli("register", str(proj))
+    assert r.returncode == 2 and "ZeroPoints.e57: [points] the file holds no points (1 scan(s) of 0 points)" \
+        in r.stderr, (r.stdout, r.stderr)
+    assert "Traceback" not in r.stderr and "structure from motion" not in r.stdout, r.stdout
+    assert not (proj / "work" / "01_sfm").exists()
+
+
 def test_wall_check_fraction_outside_0_1_is_refused():
     from photoreg.errors import InputError
     from photoreg.planar.wall import WallConfig

@@ -216,7 +216,7 @@ def run(args) -> int:
 
     import cv2
 
-    from ..formats import load_scan
+    from ..formats import load_scan, require_points
     from ..mesh import read_mesh
     from ..pipeline import Project, require_folder
     from ..planar.wall import process_wall, read_control_points
@@ -265,6 +265,7 @@ def run(args) -> int:
     for p in photos if mosaic is None else []:
         images.append(read_image(p, "photo", cv2.IMREAD_COLOR))
     scan = load_scan(proj.scan_path())  # non-finite points dropped (and counted) by the reader
+    require_points(proj.scan_path(), [scan], "nothing to match the wall's photos to")
     mesh = read_mesh(mesh_p)
     t0 = time.perf_counter()
     res = process_wall(images, scan, mesh, names=names, intrinsics=intr, manual=manual, config=cfg,

@@ -20,8 +20,8 @@ from pathlib import Path
 from ..errors import InputError
 from ..scan import Scan, ScanImage
 
-__all__ = ["load_scan", "load_scans", "list_scan_images", "detect_scan_format", "is_scan_candidate", "merge_scans",
-           "read_image",
+__all__ = ["load_scan", "load_scans", "list_scan_images", "detect_scan_format", "is_scan_candidate", "require_points",
+           "merge_scans", "read_image",
            "read_image_bytes", "image_problem", "exif_orientation",
            "SCAN_FORMATS", "SCAN_SUFFIXES"]
 
@@ -324,6 +324,16 @@ def _read_scans(path: Path) -> list[Scan]:
     from .pts import read_pts
 
     return read_pts(path)
+
+
+def require_points(path, scans: list[Scan], purpose: str) -> None:
+    """:class:`InputError` naming the file when its scans hold no point at all (a 0-row PLY, a header-only PTS, an
+    E57 scan of 0 points); ``purpose`` says what cannot be done (info, register and wall share the message)."""
+    if sum(len(s) for s in scans):
+        return
+    held = f"{len(scans)} scan(s) of 0 points" if scans else "no scans"
+    raise InputError(f"the file holds no points ({held}); {purpose} (was it exported empty?)", path=path,
+                     field="points")
 
 
 def load_scan(path, merge: bool = True) -> Scan:

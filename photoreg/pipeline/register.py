@@ -282,7 +282,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
 
     ``ground_truth`` ({photo name: Camera}, e.g. a synthetic scene's): the report also holds the errors
     against it (:func:`evaluate_against_ground_truth`, ``report["ground_truth"]``)."""
-    from ..formats import load_scan
+    from ..formats import load_scan, require_points
     from ..mesh import read_mesh
 
     project = Project(require_folder(root, "project folder"))
@@ -339,6 +339,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         if "scan" not in _scan_cache:
             say(f"reading scan {scan_path.name}")
             _scan_cache["scan"] = load_scan(scan_path)  # non-finite points dropped (and counted) by the reader
+            require_points(scan_path, [_scan_cache["scan"]], "nothing to register the photos to")
         return _scan_cache["scan"]
 
     def mesh():
