@@ -30,6 +30,10 @@ class InputError(PhotoregError, ValueError):
         super().__init__(prefix + message)
 
 
+class UnknownFormatError(InputError):
+    """A file is of no format the reader asked recognises (``info`` then says it is no scan, camera or mesh)."""
+
+
 class ConfigError(InputError):
     """A configuration file or value is invalid."""
 

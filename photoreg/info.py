@@ -6,10 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, UnknownFormatError
 
 MESH_SUFFIXES = {".obj"}
-SCAN_SUFFIXES = {".e57", ".ptx", ".las", ".laz", ".pts", ".xyz"}
 
 
 def _ply_has_faces(path: Path) -> bool:
@@ -53,7 +52,15 @@ def describe(path) -> dict:
         from .formats import detect_scan_format, list_scan_images, load_scans, require_points
     except ImportError as e:  # pragma: no cover - during bootstrap
         raise InputError(f"scan readers unavailable: {e}", path=path) from None
-    scans = load_scans(path)
+    try:
+        scans = load_scans(path)
+    except UnknownFormatError as e:  # the scan readers were the last to try: nothing reads the file
+        from .formats.cameras import FORMATS
+
+        raise UnknownFormatError(f"not a recognised scan, camera or mesh format. As a scan: {e.message}. Camera "
+                                 f"formats: {', '.join(FORMATS)}, our .json, Strecha .camera, KITTI calib .txt; mesh "
+                                 f"formats: {', '.join(sorted(MESH_SUFFIXES))}, .ply with faces, .glb", path=path
+                                 ) from None
     out = {"type": "scan", "scans": len(scans), "points": int(sum(len(s) for s in scans))}
     ims = list_scan_images(path) if detect_scan_format(path) == "e57" else []  # an E57 may hold images only
     if not ims:

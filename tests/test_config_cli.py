@@ -134,6 +134,16 @@ def test_cli_info_refuses_scan_files_without_points(tmp_path, shared_data):
         assert "Traceback" not in r.stderr and "type: scan" not in r.stdout
 
 
+def test_cli_info_says_a_text_file_nothing_reads_is_no_recognised_format(shared_data):
+    """Strecha's K.txt (3×3 intrinsics) was described as 'type: scan, points: 3'; Middlebury's templeSR_par.txt
+    failed with the PTS reader's 'line 2: expected numbers'."""
+    for f in (shared_data / "sfm/strecha/fountain-P11/images/K.txt",
+              shared_data / "sfm/middlebury/templeSparseRing/templeSR_par.txt"):
+        r = _cli("info", str(f))
+        assert r.returncode == 2 and f"{f}: not a recognised scan, camera or mesh format" in r.stderr, r.stderr
+        assert "type: scan" not in r.stdout and "line 2" not in r.stderr and "Traceback" not in r.stderr
+
+
 def test_shipped_configs_are_valid():
     from pathlib import Path
 

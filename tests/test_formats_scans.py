@@ -571,6 +571,36 @@ def test_pts_variants_and_dispatch(tmp_path):
         load_scan(tmp_path / "empty.ptx")
 
 
+def test_text_that_is_no_point_cloud_is_refused(tmp_path, shared_data):
+    """Strecha's images/K.txt (a 3×3 intrinsic matrix; Strecha et al. 2008) was read as 3 points, and Middlebury's
+    templeSR_par.txt (Seitz et al. 2006: a count, then 'name k11..t3' lines) failed on 'line 2: expected
+    numbers': both are UnknownFormatErrors naming the file. Matrix-shaped text declared by a count line or named
+    .xyz, and 2 or 5 points, are still points."""
+    from photoreg.errors import UnknownFormatError
+
+    k = shared_data / "sfm/strecha/fountain-P11/images/K.txt"
+    par = shared_data / "sfm/middlebury/templeSparseRing/templeSR_par.txt"
+    with pytest.raises(UnknownFormatError, match=r"3 lines of 3 numbers, the shape of a 3×3 matrix") as ei:
+        load_scan(k)
+    assert str(k) in str(ei.value)
+    with pytest.raises(UnknownFormatError, match="not a text point cloud") as ei:
+        load_scan(par)
+    assert str(par) in str(ei.value) and "line 2" not in str(ei.value)
+    (tmp_path / "p.txt").write_text("1 0 0 0\n0 1 0 0\n0 0 1 0\n")  # a 3×4 P
+    with pytest.raises(UnknownFormatError, match="3×4 matrix"):
+        load_scan(tmp_path / "p.txt")
+    (tmp_path / "k.txt").write_text("3\n" + k.read_text())  # a count line says these are 3 points
+    assert load_scan(tmp_path / "k.txt").xyz.tolist() == np.loadtxt(k).tolist()
+    (tmp_path / "k3.xyz").write_text(k.read_text())  # so does the suffix
+    assert len(load_scan(tmp_path / "k3.xyz")) == 3
+    rows = np.arange(15.0).reshape(5, 3)
+    np.savetxt(tmp_path / "five.txt", rows)
+    assert load_scan(tmp_path / "five.txt").xyz.tolist() == rows.tolist()
+    (tmp_path / "notes.txt").write_text("scanned on 3 May\nstation 2 of 4\n")
+    with pytest.raises(UnknownFormatError, match="not a text point cloud"):
+        load_scan(tmp_path / "notes.txt")
+
+
 def test_ply_scan_keeps_its_grid_and_station(tmp_path):
     """The PLY photoreg writes for a structured scan holds row/column and the station (comments): both come
     back, so a PLY project gets the station panorama and the native grid image like an E57 one."""

@@ -3,8 +3,9 @@
 ``load_scans(path)`` returns every scan (station) of a file, ``load_scan(path)`` one scan (the
 only one, or all merged), ``list_scan_images(path)`` the images embedded in it (E57 ``images2D``).
 The format is chosen from the content first (E57 ``ASTM-E57``, LAS/LAZ ``LASF``, PLY ``ply``
-signatures; a PTX header), then from the suffix (``.ptx``; ``.pts``, ``.xyz``, ``.txt``, ``.asc``,
-``.csv`` as PTS-style text). Anything else raises :class:`~photoreg.errors.InputError` naming the
+signatures; a PTX header), then from the suffix (``.ptx``; ``.pts``, ``.xyz`` as PTS-style text; ``.txt``,
+``.asc``, ``.csv`` too, but only when a line of at least 3 numbers is among the first 20, since other text
+files share these suffixes). Anything else raises :class:`~photoreg.errors.UnknownFormatError` naming the
 file and listing the supported formats.
 
 Points are float64 in the file's world frame; intensity is kept as read (see each reader's
@@ -17,7 +18,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from ..errors import InputError
+from ..errors import InputError, UnknownFormatError
 from ..scan import Scan, ScanImage
 
 __all__ = ["load_scan", "load_scans", "list_scan_images", "detect_scan_format", "is_scan_candidate", "require_points",
@@ -272,13 +273,17 @@ def detect_scan_format(path) -> str:
             return "ptx"
         raise InputError(f"has the .ptx suffix but does not start with a PTX header (columns, rows, scanner "
                          f"position and axes, a 4×4 transform; starts with {head[:16]!r})", path=path)
-    if by_suffix is not None:
+    if by_suffix is not None and path.suffix.lower() not in TEXT_SUFFIXES:
         return by_suffix
     if _looks_like_text_points(head):
-        log.info("%s: unknown suffix; reading as PTS-style text", path)
+        if by_suffix is None:
+            log.info("%s: unknown suffix; reading as PTS-style text", path)
         return "pts"
-    raise InputError(f"unknown scan format (suffix {path.suffix or 'none'!r}, starts with {head[:8]!r}); "
-                     f"{_supported()}", path=path)
+    if by_suffix is not None:
+        raise UnknownFormatError(f"not a text point cloud: none of its first lines holds 3 or more numbers (x y z "
+                                 f"...; starts with {head[:40]!r}); {_supported()}", path=path)
+    raise UnknownFormatError(f"unknown scan format (suffix {path.suffix or 'none'!r}, starts with {head[:8]!r}); "
+                             f"{_supported()}", path=path)
 
 
 def load_scans(path) -> list[Scan]:

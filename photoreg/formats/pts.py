@@ -22,6 +22,10 @@ Conventions:
   (the surplus is ignored with a warning, like PDAL); a block the file ends inside is an
   :class:`~photoreg.errors.InputError` (a truncated file), like a truncated PTX.
 * A point line with fewer than 3 numbers is an error naming the line (it was read as a NaN point).
+* A ``.txt`` / ``.asc`` / ``.csv`` file (or one of an unknown suffix) of 3 or 4 lines of 3 or 4 numbers and no
+  count line (3×3, 3×4, 4×3, 4×4) is refused as a matrix (camera intrinsics ``K.txt``, a rotation, a projection,
+  a transform), not read as 3 or 4 points. Smaller files (1–2 points) and larger ones are read, and so is a
+  matrix-shaped block that a count line declares, or one in a ``.pts`` / ``.xyz`` file (named as points).
 
 The module also holds the fast text helpers the PTX reader uses (numpy's C ``loadtxt`` over
 newline-aligned chunks, with a ragged-row fallback).
@@ -36,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, UnknownFormatError
 from ..scan import Scan
 
 __all__ = ["read_pts"]
@@ -189,6 +193,11 @@ def read_nonempty_bytes(path: Path) -> bytes:
 
 
 # --------------------------------------------------------------------------- PTS reader
+#: shapes of a count-less file that are a matrix, not points (see the module docstring)
+_MATRIX_SHAPES = {(3, 3): "camera intrinsics K or a rotation", (3, 4): "a projection P = K [R | t]",
+                  (4, 4): "a 4×4 transform", (4, 3): "a rotation and a translation"}
+
+
 def read_pts(path) -> list[Scan]:
     """Read a PTS / XYZ / ASCII point file: one :class:`Scan` per counted block."""
     path = Path(path)
@@ -247,6 +256,14 @@ def read_pts(path) -> list[Scan]:
             blocks.append((arr, None))
             break
 
+    from . import SCAN_SUFFIXES, TEXT_SUFFIXES
+
+    generic = path.suffix.lower() in TEXT_SUFFIXES or path.suffix.lower() not in SCAN_SUFFIXES
+    if generic and len(blocks) == 1 and blocks[0][1] is None and blocks[0][0].shape in _MATRIX_SHAPES:
+        r, c = blocks[0][0].shape
+        raise UnknownFormatError(f"holds {r} lines of {c} numbers, the shape of a {r}×{c} matrix "
+                                 f"({_MATRIX_SHAPES[r, c]}), not a point cloud; were these {r} points, put the count "
+                                 f"line '{r}' first (PTS)", path=path)
     scans = []
     for k, (arr, _count) in enumerate(blocks):
         name = path.stem if len(blocks) == 1 else f"{path.stem} #{k}"
