@@ -360,6 +360,31 @@ def test_cli_kermit_obj_glb(pmvs, folders, tmp_path):
     assert main(["pmvs", str(tmp_path), "--out", str(out)]) == 2
 
 
+def test_texture_cli_finds_the_visualize_images_of_pmvs_cameras(pmvs, tmp_path):
+    """``texture --cameras <PMVS folder> --images <its visualize/>``: the cameras are named after the original photos
+    (image_list.txt: templeSR0001.png …) and every view was dropped with 'no image for camera'; their images are
+    visualize/NNNNNNNN.jpg. With them found, a held-out view is rendered better than a constant colour."""
+    import json
+
+    from photoreg.cli import main
+    from photoreg.formats.pmvs import read_pmvs_image_list
+    from photoreg.mesh import write_mesh
+
+    folder = pmvs / "templeSparseRing"
+    mesh, _ = mesh_points(read_pmvs_folder(folder).points, PmvsConfig(mesher="ball"))
+    write_mesh(tmp_path / "temple.ply", mesh)
+    out = tmp_path / "out"
+    rc = main(["-q", "texture", "--mesh", str(tmp_path / "temple.ply"), "--cameras", str(folder), "--images",
+               str(folder / "visualize"), "--out", str(out), "--no-level", "--no-blend", "--no-glb",
+               "--holdout", "templeSR0005.png"])
+    assert rc == 0
+    rep = json.loads((out / "report.json").read_text())
+    names = sorted(read_pmvs_image_list(folder).values())
+    assert len(names) == 16 and sorted(rep["inputs"]["views_used"] + ["templeSR0005.png"]) == names
+    held = rep["heldout"]
+    assert held["psnr_raw"] > held["baseline_constant_colour_psnr"] + 1 and held["ssim_raw"] > 0.3, held
+
+
 def test_folder_without_patch_textures(pmvs, tmp_path):
     """A third party's PMVS folder with no .patch: candidates by ray casting; it still textures."""
     f = read_pmvs_folder(pmvs / "projectionapp_partial")

@@ -11,8 +11,9 @@ Two forms::
 our JSON list of camera dicts (:meth:`photoreg.camera.Camera.to_dict`, or ``{"cameras": [...]}``), an
 OpenMVS scene (``.mvs``), a COLMAP model folder, Metashape XML, Bundler ``bundle.out``, OpenCV JSON,
 nerfstudio ``transforms.json``, or ``register``'s ``cameras/`` folder. Images are found by the camera's name in
-DIR (or by its stem with any image suffix); cameras whose image is missing are dropped with a
-warning. ``--holdout NAME`` textures without that view and scores the result in it.
+DIR (or by its stem with any image suffix), those of a PMVS folder also by their index (its
+``visualize/NNNNNNNN.jpg``, where ``image_list.txt`` names the camera after the original photo); cameras whose
+image is missing are dropped with a warning. ``--holdout NAME`` textures without that view and scores the result in it.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ def add_arguments(p):
     p.add_argument("project", nargs="?", type=Path, help="project folder (instead of --mesh/--cameras/--images)")
     p.add_argument("--mesh", type=Path, help="mesh to texture (.ply / .obj)")
     p.add_argument("--cameras", type=Path, help="camera file or folder: our JSON, OpenMVS .mvs, COLMAP, Metashape "
-                   "XML, Bundler, OpenCV JSON, transforms.json, or register's cameras/ folder")
+                   "XML, Bundler, OpenCV JSON, transforms.json, a PMVS folder, or register's cameras/ folder")
     p.add_argument("--images", type=Path, help="folder of the photos")
     p.add_argument("--out", type=Path, help="output folder (default PROJECT/texture)")
     p.add_argument("--selection", choices=["mrf", "cost", "region"], help="view selection (default: the project's "
@@ -126,10 +127,13 @@ def run(args) -> int:
         cfg = dataclasses.replace(cfg, **over)
     require_folder(img_d, "image folder", field="--images")
     mesh = read_mesh(mesh_p)
+    from ..formats.pmvs import pmvs_image_stems
+
     cams = load_cameras(cams_p, img_d)
+    index = pmvs_image_stems(cams_p)  # a PMVS camera named after its original photo; its image is NNNNNNNN.*
     used, images, by_stem = [], [], []
     for c in cams:
-        p = _image_path(img_d, c.name)
+        p = _image_path(img_d, c.name) or (_image_path(img_d, index[c.name]) if c.name in index else None)
         if p is None:
             log.warning("no image for camera %r in %s: view dropped", c.name, img_d)
             continue

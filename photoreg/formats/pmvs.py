@@ -129,11 +129,27 @@ def read_pmvs_camera(path, image_size: tuple[int, int] | None = None, name: str 
         return Camera.from_projection(P, w, h, name=name)
 
 
+def _camera_files(folder: Path) -> tuple[Path, list[Path]]:
+    """The ``txt/`` folder of a PMVS folder (or the ``txt`` folder itself) and its ``NNNNNNNN.txt`` files."""
+    txt = folder if folder.name == "txt" and not (folder / "txt").is_dir() else folder / "txt"
+    return txt, sorted(p for p in txt.glob("*.txt") if re.fullmatch(r"\d+", p.stem))
+
+
+def pmvs_image_stems(folder) -> dict[str, str]:
+    """{camera name: ``NNNNNNNN``} for the cameras of a PMVS folder that ``image_list.txt`` names after their
+    original photo (:func:`read_pmvs_camera`): their image is ``visualize/NNNNNNNN.*``. Empty for a path that
+    is no PMVS folder."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return {}
+    txt, files = _camera_files(folder)
+    names = read_pmvs_image_list(txt.parent)
+    return {names[p.stem]: p.stem for p in files if p.stem in names}
+
+
 def read_pmvs_cameras(folder, image_size: tuple[int, int] | None = None) -> list[Camera]:
     """Every ``txt/NNNNNNNN.txt`` of a PMVS folder (or of the ``txt`` folder itself), in index order."""
-    folder = Path(folder)
-    txt = folder if folder.name == "txt" and not (folder / "txt").is_dir() else folder / "txt"
-    files = sorted(p for p in txt.glob("*.txt") if re.fullmatch(r"\d+", p.stem))
+    txt, files = _camera_files(Path(folder))
     if not files:
         raise InputError("no txt/NNNNNNNN.txt camera files", path=txt)
     return [read_pmvs_camera(p, image_size=image_size) for p in files]
