@@ -27,9 +27,9 @@ def describe(path) -> dict:
     if not path.exists():
         raise InputError("file not found", path=path)
     suf = path.suffix.lower()
-    from .formats.cameras import is_kitti_calib, read_camera_entries
+    from .formats.cameras import is_camera_model, is_kitti_calib, read_camera_entries
 
-    if path.is_dir() or suf == ".mvs" or (suf not in (".json", ".camera") and _camera_format(path)):
+    if is_camera_model(path):
         return _describe_camera_model(path)
     if suf == ".glb":
         return _describe_glb(path)
@@ -79,17 +79,6 @@ def _describe_cameras(cams, count=None) -> dict:
             f"{cam.width}×{cam.height} f=({cam.fx:.2f}, {cam.fy:.2f}) c=({cam.cx:.2f}, {cam.cy:.2f}) "
             f"k1={cam.dist[0]:+.4f} centre={np.round(cam.center, 4).tolist()}")
     return out
-
-
-def _camera_format(path: Path) -> str | None:
-    """The camera format of a file (Bundler, COLMAP, Metashape, PMVS, OpenCV YAML/XML ...), None for scans
-    and meshes (:func:`photoreg.formats.cameras.detect_camera_format` refuses them)."""
-    from .formats.cameras import detect_camera_format
-
-    try:
-        return detect_camera_format(path)
-    except InputError:
-        return None
 
 
 def _describe_camera_model(path: Path) -> dict:

@@ -572,6 +572,33 @@ def test_cli_render(tmp_path):
     assert r.returncode == 2 and "outside the 320×240 render" in r.stderr
 
 
+def test_cli_render_takes_every_camera_format_texture_reads(tmp_path):
+    """``render --camera`` reads the camera files and folders ``texture --cameras`` reads (a COLMAP folder, a
+    Metashape XML, register's cameras/ folder), ``--name`` picking one: it said 'camera file not found' for the
+    folder and 'cannot parse camera JSON' for the XML. The render is the JSON camera's."""
+    from photoreg.cli import main
+    from photoreg.formats.cameras import write_cameras
+    from photoreg.synthetic import write_scan_file
+
+    scan, _ = _two_planes(n_far=20_000)
+    write_scan_file(tmp_path / "s.ply", scan)
+    cam = _plate_camera(w=160, h=120, f=175)
+    cams, names = [cam, cam.copy(name="b", t=cam.t + [0.3, 0.0, 0.0])], ["plate.jpg", "b.jpg"]
+    (tmp_path / "cam.json").write_text(json.dumps(cam.to_dict()))
+    for fmt in ("colmap", "metashape", "opencv"):
+        write_cameras(tmp_path / "cameras" / fmt, cams, fmt, image_names=names)
+    base = ["-q", "render", str(tmp_path / "s.ply"), "--stem", "r", "--out"]
+    assert main([*base, str(tmp_path / "json"), "--camera", str(tmp_path / "cam.json")]) == 0
+    ref = np.load(tmp_path / "json" / "r_index.npy")
+    for what, name in (("cameras/colmap", "plate"), ("cameras/metashape/cameras.xml", "plate.jpg"),
+                       ("cameras", "plate.jpg")):
+        out = tmp_path / what.replace("/", "_")
+        assert main([*base, str(out), "--camera", str(tmp_path / what), "--name", name]) == 0, what
+        got = Camera.from_dict(json.loads((out / "r.json").read_text())["camera"])
+        assert max(got.pose_error(cam)) < 1e-6 and abs(got.fx - cam.fx) < 1e-6, what
+        assert np.mean(np.load(out / "r_index.npy") == ref) > 0.999, what
+
+
 def test_cli_render_write_failure_names_the_file_and_the_os_reason(tmp_path, capsys):
     """cv2.imwrite only returns False: the error was 'cannot write image' without a reason (and a failing
     clean-up of the temporary name was an OSError traceback)."""

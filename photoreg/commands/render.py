@@ -5,8 +5,10 @@
     photoreg render SCAN --grid --out DIR
 
 ``CAM.json`` is a :meth:`Camera.to_dict` object, a list of them, or a synthetic
-``ground_truth.json`` (``cameras`` list; pick one with ``--name``, matched against the camera
-name or its image file name). Outputs in ``DIR`` (each written to a temporary name, then renamed):
+``ground_truth.json`` (``cameras`` list), or any camera file or folder ``texture --cameras`` reads
+(COLMAP, Metashape XML, Bundler, OpenMVS, register's ``cameras/<format>``, ...); pick one of several
+with ``--name``, matched against the camera name, its image file name or stem. Outputs in ``DIR`` (each
+written to a temporary name, then renamed):
 ``<stem>.png`` (8-bit image), ``<stem>_depth.tiff`` (float32 metres, NaN empty),
 ``<stem>_index.npy`` (int64 point index, −1 empty), ``<stem>_mask.png``, ``<stem>.json``
 (camera, statistics) and, with ``--photo``, ``<stem>_overlay.png`` (render edges on the photo).
@@ -33,10 +35,11 @@ log = logging.getLogger(__name__)
 def add_arguments(p) -> None:
     p.add_argument("scan", type=Path, help="scan file (E57, PTX, LAS/LAZ, PLY, PTS, KITTI .bin)")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--camera", type=Path, help="camera JSON (Camera.to_dict, a list, or ground_truth.json)")
+    g.add_argument("--camera", type=Path, help="camera file or folder: our JSON (Camera.to_dict, a list, "
+                   "ground_truth.json), COLMAP, Metashape XML, Bundler, OpenMVS, register's cameras/<format>, ...")
     g.add_argument("--panorama", action="store_true", help="equirectangular render from the scanner station")
     g.add_argument("--grid", action="store_true", help="native row/column image of a structured scan")
-    p.add_argument("--name", help="camera to render when the JSON holds several (name or image file name)")
+    p.add_argument("--name", help="camera to render when the file holds several (name, image file name or stem)")
     p.add_argument("--mesh", type=Path, help="the scan's mesh (PLY/OBJ): decides visibility, fills the surface")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--stem", type=file_stem,

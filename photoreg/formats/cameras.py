@@ -39,7 +39,7 @@ from ..camera import Camera
 from ..errors import InputError
 
 __all__ = ["FORMATS", "write_cameras", "read_cameras", "detect_camera_format", "read_camera_file",
-           "read_camera_entries", "is_kitti_calib", "read_posed_cameras"]
+           "read_camera_entries", "is_kitti_calib", "is_camera_model", "read_posed_cameras"]
 
 log = logging.getLogger(__name__)
 
@@ -438,14 +438,35 @@ def read_camera_entries(path, image_size=None) -> list[tuple[set[str], dict | Ca
     return [(names(e), e) for e in entries]
 
 
+def is_camera_model(path) -> bool:
+    """Whether ``path`` is a camera folder or a multi-camera file of :func:`read_cameras`' formats (COLMAP,
+    Metashape XML, Bundler, PMVS, OpenMVS ``.mvs``, register's ``cameras/``, ...) rather than a file of
+    :func:`read_camera_entries` (our JSON, Strecha ``.camera``, KITTI calibration)."""
+    path = Path(path)
+    if path.is_dir() or path.suffix.lower() == ".mvs":
+        return True
+    if not path.is_file() or path.suffix.lower() in (".json", ".camera"):
+        return False
+    try:
+        detect_camera_format(path)
+    except InputError:  # a KITTI calibration, a scan or a mesh
+        return False
+    return True
+
+
 def read_camera_file(path, name: str | None = None, *, image=None, image_size=None) -> Camera:
-    """One :class:`Camera` from a camera file (the formats of :func:`read_camera_entries`).
+    """One :class:`Camera` from a camera file: the formats of :func:`read_camera_entries`, or any camera file
+    or folder :func:`read_posed_cameras` reads (COLMAP, Metashape XML, Bundler, register's ``cameras/``, ...),
+    whose cameras answer to their name, its file name and its stem.
 
     A file with several cameras needs ``name``, or ``image`` (a photo path whose name or stem one of
     them answers to); otherwise the error lists the names it holds.
     """
     path = Path(path)
-    entries = read_camera_entries(path, image_size)
+    if is_camera_model(path):
+        entries = [({c.name, Path(c.name).name, Path(c.name).stem} - {""}, c) for c in read_posed_cameras(path)]
+    else:
+        entries = read_camera_entries(path, image_size)
     if name is None and image is not None and len(entries) > 1:
         for cand in (Path(image).name, Path(image).stem):
             if any(cand in n for n, _ in entries):
