@@ -722,6 +722,27 @@ def test_read_camera_file_picks_one_camera_by_name_or_image(tmp_path):
     assert read_camera_file(tj, "IMG_0002.jpg").fx == 600.0
 
 
+def test_read_camera_file_lists_one_name_per_camera_and_counts_the_rest(tmp_path):
+    """12 cameras answering to name, image file name and stem: the message listed 20 names (10 cameras, each twice)
+    and said nothing of the other 2. Now 10 cameras once each, then how many more."""
+    import json
+
+    from photoreg.errors import InputError
+    from photoreg.formats.cameras import read_camera_file
+
+    cams = [Camera(640, 480, 500.0 + i, 500.0, 320.0, 240.0, name=f"IMG_{i:04d}") for i in range(1, 13)]
+    gt = tmp_path / "ground_truth.json"
+    gt.write_text(json.dumps({"cameras": [dict(c.to_dict(), image=f"photos/{c.name}.jpg") for c in cams]}))
+    for name, want in ((None, "holds 12 cameras; choose one by name"), ("nope", "no camera named 'nope'; known")):
+        with pytest.raises(InputError) as e:
+            read_camera_file(gt, name)
+        msg = str(e.value)
+        assert want in msg, msg
+        listed = msg[msg.index("IMG_0001"):].rstrip(")").split(", ")
+        assert listed == [f"IMG_{i:04d}.jpg" for i in range(1, 11)] + ["… and 2 more"], msg
+    assert read_camera_file(gt, "IMG_0012").fx == 512.0  # the names left out of the list still answer
+
+
 def test_read_posed_cameras_takes_every_format_and_refuses_a_missing_pose(tmp_path):
     """Texturing's reader: a camera without R or t is an error (it silently became the identity pose)."""
     from photoreg.formats.cameras import read_posed_cameras

@@ -454,6 +454,12 @@ def is_camera_model(path) -> bool:
     return True
 
 
+def _name_list(names: list[str], limit: int = 10) -> str:
+    """``a, b, c`` — at most ``limit`` names, then how many more."""
+    more = len(names) - limit
+    return ", ".join(names[:limit]) + (f", … and {more} more" if more > 0 else "")
+
+
 def read_camera_file(path, name: str | None = None, *, image=None, image_size=None) -> Camera:
     """One :class:`Camera` from a camera file: the formats of :func:`read_camera_entries`, or any camera file
     or folder :func:`read_posed_cameras` reads (COLMAP, Metashape XML, Bundler, register's ``cameras/``, ...),
@@ -467,6 +473,8 @@ def read_camera_file(path, name: str | None = None, *, image=None, image_size=No
         entries = [({c.name, Path(c.name).name, Path(c.name).stem} - {""}, c) for c in read_posed_cameras(path)]
     else:
         entries = read_camera_entries(path, image_size)
+    # one name per camera in messages: the longest without a folder (the image file name where there is one)
+    labels = sorted(max((x for x in n if "/" not in x), key=len, default=min(n, default="?")) for n, _ in entries)
     if name is None and image is not None and len(entries) > 1:
         for cand in (Path(image).name, Path(image).stem):
             if any(cand in n for n, _ in entries):
@@ -475,14 +483,12 @@ def read_camera_file(path, name: str | None = None, *, image=None, image_size=No
     if name is not None:
         hits = [e for n, e in entries if name in n]
         if not hits:
-            known = sorted({x for n, _ in entries for x in n if "/" not in x})
-            raise InputError(f"no camera named {name!r}; known: {', '.join(known[:20])}", path=path, field="name")
+            raise InputError(f"no camera named {name!r}; known: {_name_list(labels)}", path=path, field="name")
         entry = hits[0]
     elif len(entries) == 1:
         entry = entries[0][1]
     else:
-        known = sorted({x for n, _ in entries for x in n if "/" not in x})
-        raise InputError(f"the file holds {len(entries)} cameras; choose one by name ({', '.join(known[:20])})",
+        raise InputError(f"holds {len(entries)} cameras; choose one by name ({_name_list(labels)})",
                          path=path, field="name")
     return entry if isinstance(entry, Camera) else Camera.from_dict(entry, source=path)
 
