@@ -132,7 +132,8 @@ def _run_demo(args) -> int:
     return run_demo(args.out, seed=args.seed, n_photos=args.photos, quick=args.quick, echo=_print)
 
 
-COMMANDS["demo"] = ("make the synthetic grotto and run every step on it", _add_demo, _run_demo)
+COMMANDS["demo"] = ("make the synthetic grotto and run register on it (not texture); errors against its ground "
+                    "truth", _add_demo, _run_demo)
 
 
 def _load_plugins() -> None:
@@ -187,9 +188,10 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     level = logging.DEBUG if args.debug else (logging.WARNING if args.quiet else logging.INFO)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
-    if not args.command:
-        parser.print_help()
-        return 0
+    if not args.command:  # as argparse does for a missing argument: the usage on stderr, status 2
+        parser.print_help(sys.stderr)
+        print("photoreg: error: choose a COMMAND", file=sys.stderr)
+        return 2
     _help, _add, run = COMMANDS[args.command]
     t0 = time.perf_counter()
     try:

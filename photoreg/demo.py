@@ -1,4 +1,4 @@
-"""``photoreg demo [DIR]``: make the synthetic grotto, run every step on it, report the error.
+"""``photoreg demo [DIR]``: make the synthetic grotto, register its photos, report the error.
 
 The scene (scan, mesh, photos, ground truth) is deterministic from the seed; the registration
 sees only the scan, the mesh and the photos. Its cameras are then compared with the ground truth.

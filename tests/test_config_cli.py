@@ -45,6 +45,17 @@ def test_cli_help_lists_commands():
         assert name in r.stdout
 
 
+def test_cli_without_a_command_exits_2_and_demo_help_says_what_it_runs():
+    """Bare ``photoreg`` printed the help and exited 0; argparse's convention for a missing argument is the usage
+    on stderr and status 2. ``demo --help`` said it runs 'every step': it runs register, not texture."""
+    r = _cli()
+    assert r.returncode == 2 and r.stdout == "", (r.returncode, r.stdout)
+    assert r.stderr.startswith("usage: photoreg") and "register" in r.stderr and "choose a COMMAND" in r.stderr
+    r = _cli("demo", "--help")
+    text = " ".join(r.stdout.split())  # as argparse wrapped it
+    assert r.returncode == 0 and "every step" not in text and "run register on it (not texture)" in text, text
+
+
 def test_cli_bad_input_exits_2_without_traceback(tmp_path):
     bad = tmp_path / "broken.e57"
     bad.write_bytes(b"not an e57 file at all")
