@@ -247,8 +247,55 @@ def test_resume_depends_neither_on_the_path_spelling_nor_on_the_export_formats(r
         register_project(Path(root.name), config=RegisterConfig(seeds=3, formats=["colmap", "opencv"]))
     reused = {s for s in STEPS if any(f"step {s}: already done" in m for m in caplog.messages)}
     assert reused == set(STEPS) - {"07_export"}, sorted(reused)
-    assert sorted(p.name for p in (root / "cameras").iterdir()) == ["colmap", "opencv"]
+    assert sorted(p.name for p in (root / "work" / "07_export" / "cameras").iterdir()) == ["colmap", "opencv"]
     register_project(root, config=RegisterConfig(seeds=3))  # the other tests read every format
+
+
+def test_export_of_some_formats_keeps_the_other_formats_folders(registered, caplog):
+    """``register --formats colmap,metashape`` on a finished project: only those two are rewritten; the other
+    formats' folders (bundler, pmvs, openmvs with their resampled photos, ...) stay as they were (the export
+    replaced the whole cameras/ folder, so they were deleted silently). When the registration's cameras have
+    changed since those folders were written, a warning names them."""
+    import logging
+
+    from photoreg.pipeline.register import CAMERA_FORMATS, RegisterConfig, register_project
+
+    root, _, _ = registered
+    cams_dir = root / "cameras"
+
+    def files(fmt):
+        return {str(p.relative_to(cams_dir)): (p.stat().st_ino, p.stat().st_mtime_ns, p.stat().st_size)
+                for p in sorted((cams_dir / fmt).rglob("*")) if p.is_file()}
+
+    others = [f for f in CAMERA_FORMATS if f not in ("colmap", "metashape")]
+    before = {f: files(f) for f in CAMERA_FORMATS}
+    assert all(before.values()) and any("undistorted/" in k for k in before["bundler"]), sorted(before)
+    (cams_dir / "NOTES.txt").write_text("a user's file\n")
+    with caplog.at_level(logging.INFO, logger="photoreg.pipeline"):
+        register_project(root, config=RegisterConfig(seeds=3, formats=["colmap", "metashape"]))
+    assert sorted(p.name for p in cams_dir.iterdir()) == sorted([*CAMERA_FORMATS, "NOTES.txt"])
+    assert {f: files(f) for f in others} == {f: before[f] for f in others}  # the very same files, untouched
+    for f in ("colmap", "metashape"):  # rewritten by this export
+        assert files(f) and files(f) != before[f], f
+    assert any("kept" in m and "bundler" in m and "NOTES.txt" in m for m in caplog.messages), caplog.messages
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING and "other cameras" in r.message]
+    # the registration's cameras change (here its last step's file is edited, standing for a re-registration):
+    # the formats kept from before no longer match them, and the warning says which
+    final = root / "work" / "06_direct" / "cameras.json"
+    text = final.read_text()
+    doc = json.loads(text)
+    doc["cameras"][0]["t"][0] += 0.01
+    final.write_text(json.dumps(doc))
+    caplog.clear()
+    try:
+        with caplog.at_level(logging.INFO, logger="photoreg.pipeline"):
+            register_project(root, config=RegisterConfig(seeds=3, formats=["colmap", "metashape"]))
+        warned = [r.message for r in caplog.records if r.levelno == logging.WARNING and "other cameras" in r.message]
+        assert len(warned) == 1 and all(f in warned[0] for f in others) and "metashape" not in warned[0], warned
+    finally:
+        final.write_text(text)
+        (cams_dir / "NOTES.txt").unlink()
+        register_project(root, config=RegisterConfig(seeds=3))  # the other tests read every format
 
 
 def test_direct_refinement_step_reuses_earlier_steps_and_reports_per_photo(registered):

@@ -668,6 +668,12 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
             skipped[p.name] = why
 
     # ---- 06 export
+    # which cameras each format's folder was written for: cameras/ folders of formats not exported this time are
+    # kept (below), and the next export tells whether they still hold this registration's cameras
+    cams_digest = fingerprint([], config={"cams": [final_cams[n].to_dict() for n in sorted(final_cams)]})
+    others = sorted(p.name for p in project.cameras_dir.iterdir()
+                    if p.name not in cfg.formats) if project.cameras_dir.is_dir() else []
+
     def step_export(tmp: Path) -> dict:
         from ..formats.cameras import write_cameras
 
@@ -722,11 +728,21 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                 shutil.rmtree(tmp / "cameras" / fmt, ignore_errors=True)  # e.g. its resampled photos
                 written[fmt] = f"not written: {e}"
                 say(f"cameras/{fmt}: {written[fmt]}")
-        return {"formats": written}
+        before = project.step_record("07_export").get("summary", {}).get("cameras_digest", {})
+        digests = {k: before[k] for k in others if k in before} | {
+            f: cams_digest for f, w in written.items() if not isinstance(w, str)}
+        return {"formats": written, "cameras_digest": digests}
 
     export_summary, _ = run_step(project, "07_export", step_export, fingerprint_=fingerprint(
         inputs, root=project.root, config={**cfg_d, **cfg_export, "cams": [c.to_dict() for c in final_cams.values()]}))
-    _publish(project, project.step_dir("07_export") / "cameras", project.cameras_dir)
+    kept = _publish(project, project.step_dir("07_export") / "cameras", project.cameras_dir, keep=others)
+    if kept:
+        say(f"cameras/: kept {', '.join(kept)} as they were (not among the formats of this export)")
+        stale = [k for k in kept if k in CAMERA_FORMATS
+                 and export_summary.get("cameras_digest", {}).get(k, cams_digest) != cams_digest]
+        if stale:
+            log.warning("cameras/%s: written for other cameras than this registration's (an earlier run); rewrite "
+                        "them with --formats %s", ", ".join(stale), ",".join(stale))
 
     report = {"project": str(project.root), "scan": scan_path.name, "photos": len(photos),
               "matching_attribute": _attribute,
@@ -1039,10 +1055,12 @@ def _photo_pass(folder: Path, names: list, cams: list, sparse, targets: dict, ph
     return written
 
 
-def _publish(project: Project, src: Path, dst: Path) -> None:
-    """Copy the exported camera files into PROJECT/cameras (replacing the previous ones atomically)."""
+def _publish(project: Project, src: Path, dst: Path, keep: list[str] = ()) -> list[str]:
+    """Copy the exported camera files into PROJECT/cameras (replacing the previous ones atomically). The entries
+    of the previous folder named in ``keep`` (formats not exported this time, a user's files) are carried across
+    the swap; returns those that were."""
     if not src.is_dir():
-        return
+        return []
     for stale in [*dst.parent.glob(f".{dst.name}.tmp*"), *dst.parent.glob(f".{dst.name}.old*")]:
         shutil.rmtree(stale, ignore_errors=True)  # left by a run that was killed or failed here
     tmp = dst.with_name(f".{dst.name}.tmp{os.getpid()}")
@@ -1052,8 +1070,18 @@ def _publish(project: Project, src: Path, dst: Path) -> None:
         except OSError:
             shutil.copy2(a, b)
 
+    kept = []
     try:
         shutil.copytree(src, tmp, copy_function=link_or_copy)
+        for name in keep:  # hard links too: the previous folder stays whole until the swap
+            old_entry = dst / name
+            if (tmp / name).exists() or not (old_entry.exists() or old_entry.is_symlink()):
+                continue
+            if old_entry.is_dir() and not old_entry.is_symlink():
+                shutil.copytree(old_entry, tmp / name, symlinks=True, copy_function=link_or_copy)
+            else:
+                shutil.copy2(old_entry, tmp / name, follow_symlinks=False)
+            kept.append(name)
         if dst.exists():
             old = dst.with_name(f".{dst.name}.old{os.getpid()}")
             os.replace(dst, old)
@@ -1069,6 +1097,7 @@ def _publish(project: Project, src: Path, dst: Path) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
         raise InputError(f"cannot replace the camera files: {e.strerror or e} (the step's files are in {src})",
                          path=dst) from None
+    return kept
 
 
 def reference_cameras(path, project: Project, say=None) -> dict[str, Camera]:
