@@ -224,7 +224,7 @@ def test_manual_points_fill_sparse_areas_via_cli(wall_run, tmp_path):
     assert q2 < 0.5 * q1 and np.nanmedian(e2) < 0.5, (q1, q2, np.nanmedian(e2))
 
 
-def test_manual_points_alone_map_the_wall(wall_run, tmp_path):
+def test_manual_points_alone_map_the_wall(wall_run, tmp_path, caplog):
     """``--no-auto`` with a user's control points only: the map was built from the first 3 of them in Qhull's
     incremental mode, which needs 4 in general position, so every manual-only run failed ("cannot be
     triangulated (collinear or coincident?)"), also the fall-back the tool itself suggests when the automatic
@@ -254,6 +254,14 @@ def test_manual_points_alone_map_the_wall(wall_run, tmp_path):
                  "--no-auto", "--out", str(out), "--no-loo", "--no-glb"]) == 0
     rep = json.loads((out / "report.json").read_text())
     assert rep["control_points"]["auto"] == 0 and rep["control_points"]["manual"] == len(pick) >= 30
+    # the clicks span the 10–90 % range: the vertices beyond lie outside their hull, a WARNING with the fraction
+    # (it was a plain line of the summary, exit 0 as now)
+    n_out, total = rep["vertices"]["outside_hull"], rep["vertices"]["total"]
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING" and "outside the control" in
+              r.getMessage()]
+    assert 0 < n_out < total and len(warned) == 1, (n_out, total, warned)
+    assert warned[0].startswith(f"{n_out} of {total} vertices ({100 * n_out / total:.1f} % of the wall's) lie "
+                                "outside the control points' hull"), warned
     v = np.loadtxt(out / "vertices.csv", delimiter=",", skiprows=1)
     inside = (v[:, 3] == 0) & np.isfinite(truth).all(1)  # within the clicks' hull
     err = np.linalg.norm(v[inside, 1:3] - truth[inside], axis=1)

@@ -295,6 +295,11 @@ def run(args) -> int:
     v = rep["vertices"]
     print(f"vertices: {v['total']}, {v['outside_hull']} outside the control points' hull, "
           f"{v['in_sparse_triangles']} in sparse triangles (add control points there) → {out}")
+    if v["outside_hull"]:  # said as a warning: their UVs are extrapolated, not interpolated between control points
+        log.warning("%d of %d vertices (%.1f %% of the wall's) lie outside the control points' hull (it covers %.0f "
+                    "%% of the wall): their texture coordinates are extrapolated (%s); add control points there "
+                    "(--control-points)", v["outside_hull"], v["total"], 100 * v["outside_hull"] / max(1, v["total"]),
+                    100 * cp["hull_area_fraction"], cfg.outside)
     return 0
 
 
