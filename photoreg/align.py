@@ -397,8 +397,9 @@ def transfer(model: SfMModel, seeds: dict[str, Camera], *, point_pairs=None, use
         rep.update(n_points=n_p, point_inliers=int(p_inl.sum()),
                    point_residual_median=float(np.median(pe)),
                    point_residual_rms_inliers=float(np.sqrt(np.mean(pe[p_inl] ** 2))) if p_inl.any() else math.nan)
-    log.info("transfer: scale %.6g, %d seeds (centre rms %.4g, rotation max %.4g°), %d point pairs", sim.s, n_c,
-             rep.get("centre_rms", math.nan), rep.get("rotation_max_deg", math.nan), n_p)
+    log.info("transfer: scale %.6g (scan units per SfM unit), %d seeds (centre rms %.4g m (scan units), rotation "
+             "max %.4g°), %d point pairs", sim.s, n_c, rep.get("centre_rms", math.nan),
+             rep.get("rotation_max_deg", math.nan), n_p)
     return sim, out, rep
 
 

@@ -116,6 +116,7 @@ def write_report(project: Project, report: dict, *, photos_dir: Path, scan_loade
     import cv2
 
     from .camera import Camera
+    from .pipeline.register import run_time_text
     from .resection import reprojection_errors
 
     rd = project.report_dir
@@ -150,7 +151,7 @@ def write_report(project: Project, report: dict, *, photos_dir: Path, scan_loade
          "td,th{border:1px solid #ccc;padding:4px 8px;font-size:13px}img{max-width:320px}</style>",
          f"<h1>Registration report</h1><p>{html.escape(str(report.get('project')))} — scan "
          f"{html.escape(str(report.get('scan')))}; {len(rows)} of {report.get('photos')} photos registered "
-         f"in {report.get('seconds')} s.</p>"]
+         f"{html.escape(run_time_text(report))}.</p>"]
     if report.get("skipped"):
         h.append("<h2>Skipped</h2><ul>" + "".join(
             f"<li><b>{html.escape(k)}</b>: {html.escape(str(v))}</li>" for k, v in report["skipped"].items())

@@ -131,6 +131,8 @@ def test_register_compares_with_reference_cameras(registered, tmp_path):
                        text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "IMG_0001.jpg: rotation" in r.stdout and "median: rotation" in r.stdout
+    assert "photos (this run: " in r.stdout and "steps resumed: 01_sfm, 02_seeds" in r.stdout, r.stdout
+    assert "registered (this run: " in (root / "report" / "report.html").read_text()
     ev = json.loads((root / "report" / "report.json").read_text())["ground_truth"]
     assert ev["registered"] == len(rep["registered"]) and ev["median"]["rotation_deg"] < 0.05
     r = subprocess.run(base + ["--reference", str(root / "cameras" / "colmap")], env=env, capture_output=True,
@@ -239,14 +241,18 @@ def test_resume_depends_neither_on_the_path_spelling_nor_on_the_export_formats(r
     the export runs."""
     import logging
 
-    from photoreg.pipeline.register import STEPS, RegisterConfig, register_project
+    from photoreg.pipeline.register import STEPS, RegisterConfig, register_project, run_time_text
 
-    root, _, _ = registered
+    root, rep0, _ = registered
     monkeypatch.chdir(root.parent)
     with caplog.at_level(logging.INFO, logger="photoreg.pipeline"):
-        register_project(Path(root.name), config=RegisterConfig(seeds=3, formats=["colmap", "opencv"]))
+        rep = register_project(Path(root.name), config=RegisterConfig(seeds=3, formats=["colmap", "opencv"]))
     reused = {s for s in STEPS if any(f"step {s}: already done" in m for m in caplog.messages)}
     assert reused == set(STEPS) - {"07_export"}, sorted(reused)
+    # the time printed is this run's, said as such where steps were resumed (it read as the registration's)
+    assert rep0["resumed"] == [] and run_time_text(rep0) == f"in {rep0['seconds']} s"
+    assert rep["resumed"] == STEPS[:-1] and run_time_text(rep) == (
+        f"(this run: {rep['seconds']} s; steps resumed: {', '.join(STEPS[:-1])})")
     assert sorted(p.name for p in (root / "work" / "07_export" / "cameras").iterdir()) == ["colmap", "opencv"]
     register_project(root, config=RegisterConfig(seeds=3))  # the other tests read every format
 

@@ -599,6 +599,29 @@ def test_cli_render_takes_every_camera_format_texture_reads(tmp_path):
         assert np.mean(np.load(out / "r_index.npy") == ref) > 0.999, what
 
 
+def test_cli_render_says_every_file_it_wrote(tmp_path, caplog):
+    """The 'wrote …' line listed {.png,_depth.tiff,_index.npy,_mask.png,.json} also when --photo added
+    _overlay.png: it lists the files of the set as written, each of which exists."""
+    from photoreg.cli import main
+    from photoreg.synthetic import write_scan_file
+
+    scan, _ = _two_planes(n_far=5_000)
+    write_scan_file(tmp_path / "s.ply", scan)
+    cam = _plate_camera(w=64, h=48, f=70)
+    (tmp_path / "cam.json").write_text(json.dumps(cam.to_dict()))
+    cv2.imwrite(str(tmp_path / "photo.png"), np.full((48, 64, 3), 90, np.uint8))
+    for extra in ([], ["--photo", str(tmp_path / "photo.png")]):
+        out = tmp_path / f"out{len(extra)}"
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="photoreg"):
+            assert main(["render", str(tmp_path / "s.ply"), "--camera", str(tmp_path / "cam.json"),
+                         "--out", str(out), *extra]) == 0
+        line = next(m for m in caplog.messages if m.startswith("wrote "))
+        said = line[line.index("{") + 1:line.index("}")].split(",")
+        assert sorted("plate" + x for x in said) == sorted(p.name for p in out.iterdir()), line
+        assert ("_overlay.png" in said) == bool(extra), line
+
+
 def test_cli_render_write_failure_names_the_file_and_the_os_reason(tmp_path, capsys):
     """cv2.imwrite only returns False: the error was 'cannot write image' without a reason (and a failing
     clean-up of the temporary name was an OSError traceback)."""

@@ -304,6 +304,23 @@ def _toy_model(cams: dict[str, Camera], S: Sim3, rng, noise_deg=0.0, noise_c=0.0
     return SfMModel(cameras=out, points3d=P, colors=None, tracks=[[] for _ in range(len(P))])
 
 
+def test_transfer_log_line_gives_units(caplog):
+    """The transfer's line said 'scale 0.236271 … centre rms 0.007011' without units: the scale is scan units per
+    SfM unit, the centre residual in scan units (metres)."""
+    import logging
+
+    rng = np.random.default_rng(5)
+    cams = {f"c{i}": Camera.look_at([i * 0.5, (i % 3) * 0.4, 1.5 + (i % 2) * 0.3], [1.0, 5, 1.2], width=1000,
+                                    height=800, f=900, name=f"c{i}") for i in range(6)}
+    S = _random_sim(rng)
+    model = _toy_model(cams, S, rng, noise_deg=0.01, noise_c=0.002)
+    with caplog.at_level(logging.INFO, logger="photoreg.align"):
+        sim, _, rep = transfer(model, {n: cams[n] for n in ("c0", "c2", "c3", "c5")})
+    line = next(m for m in caplog.messages if m.startswith("transfer: scale"))
+    assert f"scale {sim.s:.6g} (scan units per SfM unit)" in line, line
+    assert f"centre rms {rep['centre_rms']:.4g} m (scan units)" in line, line
+
+
 def test_transfer_collinear_seeds_needs_orientations():
     rng = np.random.default_rng(3)
     cams = {f"c{i}": Camera.look_at([i * 0.5, 0, 1.5], [i * 0.5 + 0.3, 5, 1.2], width=1000, height=800, f=900,

@@ -29,7 +29,7 @@ def run(args) -> int:
     import dataclasses
 
     from ..pipeline import Project
-    from ..pipeline.register import ground_truth_lines, load_config, reference_cameras, register_project
+    from ..pipeline.register import ground_truth_lines, load_config, reference_cameras, register_project, run_time_text
     from ..progress import bar
 
     cfg = load_config(Project(args.project))
@@ -48,7 +48,7 @@ def run(args) -> int:
     ref = reference_cameras(args.reference, Project(args.project), say=print) if args.reference else None
     rep = register_project(args.project, config=cfg, force_from=args.from_step, echo=print, progress=bar("register"),
                            ground_truth=ref)
-    print(f"registered {len(rep['registered'])} of {rep['photos']} photos in {rep['seconds']} s")
+    print(f"registered {len(rep['registered'])} of {rep['photos']} photos {run_time_text(rep)}")
     if ref:
         print(f"against {args.reference}:")
         for line in ground_truth_lines(rep["ground_truth"], rep["skipped"])[1:]:

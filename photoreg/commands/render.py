@@ -174,8 +174,8 @@ def run(args) -> int:
         if vis is not None:
             _imwrite(tmp / f"{stem}_overlay.png", vis)
         atomic_write(tmp / f"{stem}.json", json.dumps(strict_json(meta), indent=2, default=str))
-    log.info("wrote %s/%s{.png,_depth.tiff,_index.npy,_mask.png,.json}: coverage %.1f %%", out, stem,
-             100 * r.coverage)
+        written = sorted(p.name[len(stem):] for p in tmp.iterdir())  # what the set holds, said as it is
+    log.info("wrote %s/%s{%s}: coverage %.1f %%", out, stem, ",".join(written), 100 * r.coverage)
     return 0
 
 

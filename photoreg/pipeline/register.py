@@ -308,6 +308,13 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
     cfg_export = {"formats": cfg_d.pop("formats")}  # and only the export on these
     t_all = time.perf_counter()
     skipped: dict[str, str] = {}
+    resumed: list[str] = []  # the steps this run found done (their time is not this run's)
+
+    def step(name: str, fn, fp: str) -> dict:
+        summary, ran = run_step(project, name, fn, fingerprint_=fp)
+        if not ran:
+            resumed.append(name)
+        return summary
 
     # photos that cannot be read (empty, truncated, undecodable) are skipped up front, checked by the one image reader
     readable = []
@@ -382,7 +389,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
 
     fp = fingerprint(inputs, root=project.root, config={"sfm": cfg.sfm})
     try:
-        sfm_summary, _ = run_step(project, "01_sfm", step_sfm, fingerprint_=fp)
+        sfm_summary = step("01_sfm", step_sfm, fp)
         sfm_ok = True
     except PhotoregError as e:
         say(f"SfM failed ({e}); every photo will be located on its own")
@@ -487,7 +494,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
 
     cfg_d["control_points"] = manual_digests  # by content: touching a file (or saving it unchanged) redoes nothing
     fp = fingerprint(inputs, root=project.root, config=cfg_d)
-    seeds_summary, _ = run_step(project, "02_seeds", step_seeds, fingerprint_=fp)
+    seeds_summary = step("02_seeds", step_seeds, fp)
     seeds_json = json.loads((project.step_dir("02_seeds") / "seeds.json").read_text())
     seeds = seeds_json["located"]
     _attribute = seeds_json.get("attribute", _attribute)  # the one that located the seeds (colour or its fall-back)
@@ -510,7 +517,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         save_model(moved, tmp / "model")
         return {"scale": sim.s, "report": rep}
 
-    transfer_summary, _ = run_step(project, "03_transfer", step_transfer, fingerprint_=fp)
+    transfer_summary = step("03_transfer", step_transfer, fp)
     moved_path = project.step_dir("03_transfer") / "model"
     moved = load_model(moved_path) if (moved_path / "model.json").is_file() else None
 
@@ -610,7 +617,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                 "without_control": {k: v["reason"] for k, v in rep.items() if not v["ok"]},
                 "manual_rejected": {k: v["manual_rejected"] for k, v in rep.items() if v.get("manual_rejected")}}
 
-    control_summary, _ = run_step(project, "04_control", step_control, fingerprint_=fp)
+    control_summary = step("04_control", step_control, fp)
     for stale in project.work.glob(".04_control.partial-*"):  # the step is published: its checkpoints go
         shutil.rmtree(stale, ignore_errors=True)
     cdir = project.step_dir("04_control")
@@ -639,7 +646,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         write_json_atomic(tmp / "cameras.json", {"cameras": [c.to_dict() | {"name": n} for n, c in cams.items()]})
         return {"adjusted": True, "registered": sorted(cams), "report": rep}
 
-    adjust_summary, _ = run_step(project, "05_adjust", step_adjust, fingerprint_=fp)
+    adjust_summary = step("05_adjust", step_adjust, fp)
     cams_json = json.loads((project.step_dir("05_adjust") / "cameras.json").read_text())["cameras"]
     final_cams = {d["name"]: Camera.from_dict(d) for d in cams_json}
 
@@ -655,7 +662,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                 "accepted": sorted(n for n, r in records.items() if r.get("accepted")),
                 "replaced": sorted(n for n, r in records.items() if r.get("used"))}
 
-    direct_summary, _ = run_step(project, "06_direct", step_direct, fingerprint_=fingerprint(
+    direct_summary = step("06_direct", step_direct, fingerprint(
         inputs, root=project.root, config={**cfg_d, **cfg_direct, "cams": [c.to_dict() for c in final_cams.values()]}))
     ddir = project.step_dir("06_direct")
     direct_records = json.loads((ddir / "direct.json").read_text())
@@ -733,7 +740,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
             f: cams_digest for f, w in written.items() if not isinstance(w, str)}
         return {"formats": written, "cameras_digest": digests}
 
-    export_summary, _ = run_step(project, "07_export", step_export, fingerprint_=fingerprint(
+    export_summary = step("07_export", step_export, fingerprint(
         inputs, root=project.root, config={**cfg_d, **cfg_export, "cams": [c.to_dict() for c in final_cams.values()]}))
     kept = _publish(project, project.step_dir("07_export") / "cameras", project.cameras_dir, keep=others)
     if kept:
@@ -753,7 +760,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
               "cameras": {n: c.to_dict() for n, c in final_cams.items()},
               "per_image": _per_image(final_cams, control, control_json, adjust_summary, direct_records,
                                       manual_control, {n: len(v[0]) for n, v in manual.items()}),
-              "seconds": round(time.perf_counter() - t_all, 2), "fingerprint": fp_prev}
+              "seconds": round(time.perf_counter() - t_all, 2), "resumed": resumed, "fingerprint": fp_prev}
     if ground_truth:
         report["ground_truth"] = evaluate_against_ground_truth(final_cams, ground_truth)
     if manual:
@@ -1131,6 +1138,16 @@ def reference_cameras(path, project: Project, say=None) -> dict[str, Camera]:
         say(f"reference {path.name}: {len(unmatched)} camera(s) match no photo and are not compared: "
             + ", ".join(unmatched[:5]) + (" …" if len(unmatched) > 5 else ""))
     return out
+
+
+def run_time_text(report: dict) -> str:
+    """How long the run of ``report`` took, for ``registered N of M photos …``: "in 3.9 s", or where steps were
+    resumed from an earlier run "(this run: 3.9 s; steps resumed: 01_sfm, …)", which is not the registration's
+    time."""
+    resumed = report.get("resumed") or []
+    if not resumed:
+        return f"in {report.get('seconds')} s"
+    return f"(this run: {report.get('seconds')} s; steps resumed: {', '.join(resumed)})"
 
 
 def ground_truth_lines(ev: dict, skipped: dict) -> list[str]:
