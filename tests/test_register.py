@@ -139,7 +139,8 @@ def test_register_compares_with_reference_cameras(registered, tmp_path):
                        text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     ev = json.loads((root / "report" / "report.json").read_text())["ground_truth"]
-    assert ev["median"]["rotation_deg"] < 1e-6 and ev["median"]["centre_m"] < 1e-6
+    # our own COLMAP export read back: equal to float rounding (acos resolves ~1e-6° near 0; the text has 17 digits)
+    assert ev["median"]["rotation_deg"] < 1e-5 and ev["median"]["centre_m"] < 1e-6
     bad = tmp_path / "other.json"
     bad.write_text(json.dumps({"cameras": [dict(rep["cameras"]["IMG_0001.jpg"], name="DSC_1.jpg")]}))
     r = subprocess.run(base + ["--reference", str(bad)], env=env, capture_output=True, text=True, timeout=600)
