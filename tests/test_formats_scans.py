@@ -616,6 +616,83 @@ def test_ply_scan_keeps_its_grid_and_station(tmp_path):
     assert np.abs(back.xyz - scan.xyz).max() < 1e-6
 
 
+# --------------------------------------------------------------------------- a folder of scan files (one per station)
+FOLDER_GEO = np.array([412345.678, 5412345.123, 312.5])  # UTM-like: float32 anywhere would lose decimetres
+
+
+@pytest.fixture(scope="module")
+def two_stations():
+    """Two stations of the synthetic grotto (coarse) moved to UTM-like coordinates, as a FARO / Leica project
+    exports them: one file per station, already registered into one frame."""
+    import dataclasses
+
+    from photoreg.synthetic import make_grotto
+
+    scene = make_grotto(1, n_photos=1, scale=0.25, scan_step_deg=1.0)
+    st2 = scene.scan.station.copy()
+    st2[:3, 3] += [0.9, 0.4, 0.0]
+    out = []
+    for s in (scene.scan, scene.simulate_scan(st2, step_deg=1.5, name="station_1")):
+        st = s.station.copy()
+        st[:3, 3] += FOLDER_GEO
+        out.append(dataclasses.replace(s, xyz=s.xyz + FOLDER_GEO, station=st))
+    return out
+
+
+def test_a_folder_of_scan_files_reads_as_their_concatenation(tmp_path, two_stations, caplog):
+    """load_scan(folder) is the merge of its files' scans (by name): every point in float64 at the georeferenced
+    offset, every station pose, one INFO line per file; a README beside them is passed over. It raised 'not a
+    file (a scan file is expected)'."""
+    from photoreg.scan import Scan
+    from photoreg.synthetic import write_scan_file
+
+    folder = tmp_path / "site"
+    a, b = two_stations
+    write_scan_file(folder / "st02.ply", b)  # written first: the order is the names', not the files'
+    write_scan_file(folder / "st01.ply", a)
+    (folder / "README.txt").write_text("FARO export, 2 stations\n")
+    with caplog.at_level(logging.INFO, logger="photoreg.formats"):
+        merged = load_scan(folder)
+    assert [r.getMessage() for r in caplog.records if "reading scan file" in r.getMessage()] == [
+        f"{folder}: reading scan file 1 of 2: st01.ply", f"{folder}: reading scan file 2 of 2: st02.ply"]
+    assert len(load_scans(folder)) == 2
+    ref = Scan.concatenate([load_scan(folder / "st01.ply"), load_scan(folder / "st02.ply")])
+    assert len(merged) == len(ref) == len(a) + len(b) > 3000
+    assert merged.xyz.dtype == np.float64
+    assert np.abs(merged.xyz - np.concatenate([a.xyz, b.xyz])).max() < 1e-9
+    assert np.array_equal(merged.xyz, ref.xyz) and np.array_equal(merged.intensity, ref.intensity)
+    assert merged.station is None and len(merged.stations) == 2
+    assert np.abs(merged.stations[0] - a.station).max() < 1e-9 and np.abs(merged.stations[1] - b.station).max() < 1e-9
+    assert merged.name == "site" and merged.source == str(folder)
+    lo, hi = merged.bounds()
+    assert np.all(lo > FOLDER_GEO - 5) and np.all(hi < FOLDER_GEO + 5)
+
+
+def test_a_folder_of_files_with_different_attributes_or_no_scan_file(tmp_path, two_stations, caplog):
+    """Files that differ in attributes (one E57 with intensity, one PLY without) follow merge_scans' rule: a
+    warning naming the file without, and the merged scan has none; a folder with no scan file names itself and
+    the accepted suffixes."""
+    import dataclasses
+
+    from photoreg.synthetic import write_scan_file
+
+    a, b = two_stations
+    write_scan_file(tmp_path / "mixed" / "a.e57", a)
+    write_scan_file(tmp_path / "mixed" / "b.ply", dataclasses.replace(b, intensity=None))
+    with caplog.at_level(logging.WARNING):
+        merged = load_scan(tmp_path / "mixed")
+    assert len(merged) == len(a) + len(b) and merged.intensity is None and len(merged.stations) == 2
+    assert any("intensity present in 1 of 2 scans (none in b.ply)" in r.getMessage() for r in caplog.records)
+    assert np.abs(merged.xyz[:len(a)] - a.xyz).max() < 1e-5  # E57: float32 in the scanner frame, pose in float64
+    (tmp_path / "none").mkdir()
+    (tmp_path / "none" / "notes.txt").write_text("scanned on 3 May\n")
+    for f in (load_scan, load_scans):
+        with pytest.raises(InputError, match=r"no scan file in this folder \(expected one of \[.*'\.e57'.*'\.ptx'"
+                           ) as e:
+            f(tmp_path / "none")
+        assert str(tmp_path / "none") in str(e.value)
+
+
 # --------------------------------------------------------------------------- damaged text scans, non-finite points
 def _ptx_text(matrix_rows, points) -> str:
     head = [str(len(points)), "1", "0 0 0", "1 0 0", "0 1 0", "0 0 1", *matrix_rows]

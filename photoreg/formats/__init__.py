@@ -2,6 +2,9 @@
 
 ``load_scans(path)`` returns every scan (station) of a file, ``load_scan(path)`` one scan (the
 only one, or all merged), ``list_scan_images(path)`` the images embedded in it (E57 ``images2D``).
+``path`` may also be a folder of scan files (one file per station, all in one frame, as FARO / Leica
+exports are): every scan file in it (:func:`scan_files`, by name) is read, and their scans are returned,
+merged or listed together.
 The format is chosen from the content first (E57 ``ASTM-E57``, LAS/LAZ ``LASF``, PLY ``ply``
 signatures; a PTX header), then from the suffix (``.ptx``; ``.pts``, ``.xyz`` as PTS-style text; ``.txt``,
 ``.asc``, ``.csv`` too, but only when a line of at least 3 numbers is among the first 20, since other text
@@ -21,7 +24,8 @@ from pathlib import Path
 from ..errors import InputError, UnknownFormatError
 from ..scan import Scan, ScanImage
 
-__all__ = ["load_scan", "load_scans", "list_scan_images", "detect_scan_format", "is_scan_candidate", "require_points",
+__all__ = ["load_scan", "load_scans", "list_scan_images", "detect_scan_format", "is_scan_candidate", "scan_files",
+           "require_points",
            "merge_scans", "read_image",
            "read_image_bytes", "image_problem", "exif_orientation",
            "SCAN_FORMATS", "SCAN_SUFFIXES"]
@@ -242,6 +246,17 @@ def is_scan_candidate(path) -> bool:
         return True  # unreadable: counted, so that detect_scan_format names the problem
 
 
+def scan_files(folder) -> list[Path]:
+    """The scan files of a folder (:func:`is_scan_candidate`), sorted by name; :class:`InputError` naming the folder
+    and the accepted suffixes when it holds none. Sub-folders are not looked into."""
+    folder = Path(folder)
+    files = sorted((p for p in folder.iterdir() if is_scan_candidate(p)), key=lambda p: p.name)
+    if not files:
+        raise InputError(f"no scan file in this folder (expected one of {sorted(SCAN_SUFFIXES)}; "
+                         f"{'/'.join(TEXT_SUFFIXES)} files count when they hold lines of numbers)", path=folder)
+    return files
+
+
 def detect_scan_format(path) -> str:
     """The reader key (``"e57"``, ``"ptx"``, ``"las"``, ``"ply"``, ``"pts"``) for a scan file."""
     path = Path(path)
@@ -289,6 +304,9 @@ def detect_scan_format(path) -> str:
 def load_scans(path) -> list[Scan]:
     """Every scan (station) in the file, points in the world frame. May be empty (an E57 without data3D).
 
+    A folder: the scans of every scan file in it (:func:`scan_files`, by name), file after file, one INFO line per
+    file read; each file is read (and checked) as on its own.
+
     Points with non-finite coordinates are dropped here, for every format, with a warning that counts them
     (:meth:`Scan.finite`); a reader drops only what its format marks as missing (PTX ``0 0 0``, E57's
     invalid state). A file whose points are all non-finite raises :class:`InputError` (a file without points keeps
@@ -296,6 +314,13 @@ def load_scans(path) -> list[Scan]:
     import numpy as np
 
     path = Path(path)
+    if path.is_dir():
+        files = scan_files(path)
+        out: list[Scan] = []
+        for k, f in enumerate(files, 1):
+            log.info("%s: reading scan file %d of %d: %s", path, k, len(files), f.name)
+            out.extend(load_scans(f))
+        return out
     scans = _read_scans(path)
     n = sum(len(s) for s in scans)
     if n and not any(np.isfinite(s.xyz).all(axis=1).any() for s in scans):
@@ -337,7 +362,8 @@ def require_points(path, scans: list[Scan], purpose: str) -> None:
     if sum(len(s) for s in scans):
         return
     held = f"{len(scans)} scan(s) of 0 points" if scans else "no scans"
-    raise InputError(f"the file holds no points ({held}); {purpose} (was it exported empty?)", path=path,
+    what = "the folder's scan files hold" if Path(path).is_dir() else "the file holds"
+    raise InputError(f"{what} no points ({held}); {purpose} (was it exported empty?)", path=path,
                      field="points")
 
 
@@ -346,18 +372,24 @@ def load_scan(path, merge: bool = True) -> Scan:
 
     Raises :class:`InputError` when the file holds no scan at all, or several with ``merge=False``.
     Merging keeps intensity / colour / normals only when every scan has them (with a warning
-    otherwise), drops grid and station, joins the intensity ranges and keeps every image.
+    otherwise), drops grid and station, joins the intensity ranges and keeps every image and every station
+    pose (``stations``). A folder of scan files: the scans of all its files merged the same way (named after
+    the folder, its ``source``); a folder of one file with one scan gives that scan.
     """
     path = Path(path)
+    folder = path.is_dir()
     scans = load_scans(path)
     if not scans:
-        raise InputError("the file holds no scans (no point clouds"
+        raise InputError(("the folder's scan files hold" if folder else "the file holds") + " no scans (no point clouds"
                          + ("; it has embedded images only: see list_scan_images)" if _has_images(path) else ")"),
                          path=path)
     if len(scans) == 1:
         return scans[0]
     if not merge:
-        raise InputError(f"the file holds {len(scans)} scans; use load_scans() or merge=True", path=path)
+        raise InputError(f"the {'folder' if folder else 'file'} holds {len(scans)} scans; use load_scans() or "
+                         "merge=True", path=path)
+    if folder:
+        return merge_scans(scans, name=path.name, source=str(path))
     return merge_scans(scans, name=path.stem)
 
 
@@ -368,16 +400,22 @@ def _has_images(path: Path) -> bool:
         return False
 
 
-def merge_scans(scans: list[Scan], name: str = "") -> Scan:
-    """Merge scans of one file (see :func:`load_scan`)."""
+def merge_scans(scans: list[Scan], name: str = "", source: str | None = None) -> Scan:
+    """Merge scans of one file or folder (see :func:`load_scan`); ``source``: the merged scan's (default: the first
+    scan's), which the warnings name."""
     if len(scans) == 1:
         return scans[0]
+    where = source or scans[0].source
     for attr in ("intensity", "rgb", "normals"):
         have = [getattr(s, attr) is not None for s in scans]
         if any(have) and not all(have):
-            log.warning("%s: %s present in %d of %d scans; the merged scan has none", scans[0].source, attr,
-                        sum(have), len(scans))
+            lacking = sorted({Path(s.source).name for s in scans if getattr(s, attr) is None and s.source})
+            which = f" (none in {', '.join(lacking)})" if source and lacking else ""  # a folder: name the files
+            log.warning("%s: %s present in %d of %d scans%s; the merged scan has none", where, attr,
+                        sum(have), len(scans), which)
     merged = Scan.concatenate(scans, name=name)
+    if source:
+        merged.source = source
     ranges = [s.intensity_range for s in scans]
     if merged.intensity is not None and all(r is not None for r in ranges):
         merged.intensity_range = (float(min(r[0] for r in ranges)), float(max(r[1] for r in ranges)))
@@ -385,8 +423,11 @@ def merge_scans(scans: list[Scan], name: str = "") -> Scan:
 
 
 def list_scan_images(path) -> list[ScanImage]:
-    """Images embedded in a scan file (E57 ``images2D``); other formats have none."""
+    """Images embedded in a scan file (E57 ``images2D``); other formats have none. A folder: those of its scan
+    files, by name."""
     path = Path(path)
+    if path.is_dir():
+        return [im for f in scan_files(path) for im in list_scan_images(f)]
     if detect_scan_format(path) != "e57":
         return []
     from .e57 import list_e57_images
