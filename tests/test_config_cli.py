@@ -405,7 +405,9 @@ def test_register_config_errors_name_the_file_and_key_before_any_work(tmp_path, 
     assert "Traceback" not in r.stderr
 
 
-def test_register_refuses_two_scan_files_and_a_damaged_one_before_sfm(tmp_path, shared_data):
+def test_register_names_a_damaged_scan_file_before_sfm_whichever_of_several_it_is(tmp_path, shared_data):
+    """Every file of scan/ is checked before any work (several are merged, one per station): a damaged one is named
+    whether it comes first or not."""
     proj = tmp_path / "p"
     (proj / "photos").mkdir(parents=True)
     (proj / "scan").mkdir()
@@ -417,15 +419,19 @@ def test_register_refuses_two_scan_files_and_a_damaged_one_before_sfm(tmp_path, 
     r = _cli("register", str(proj))
     assert r.returncode == 2 and "a.ptx" in r.stderr and "PTX header" in r.stderr, r.stderr
     assert "structure from motion" not in r.stdout
-    (proj / "scan" / "b.las").write_bytes(b"LASF")
+    (proj / "scan" / "b.xyz").write_text("1 2 3\n4 5 6\n7 8 10\n")  # a good second file
     r = _cli("register", "-q", str(proj))  # the flags also work after the subcommand
-    assert r.returncode == 2 and "2 scan files" in r.stderr, r.stderr
+    assert r.returncode == 2 and "a.ptx" in r.stderr and "PTX header" in r.stderr, r.stderr
+    (proj / "scan" / "a.ptx").rename(proj / "scan" / "c.ptx")  # now after the good one
+    r = _cli("register", "-q", str(proj))
+    assert r.returncode == 2 and "c.ptx" in r.stderr and "PTX header" in r.stderr, r.stderr
+    assert "structure from motion" not in r.stdout
 
 
 def test_project_scan_is_any_file_the_scan_readers_take(tmp_path, shared_data):
     """A KITTI velodyne .bin (KITTI, CC BY-NC-SA 3.0) or a PDAL PTS renamed .txt in scan/ was refused ("project has
     no scan") though info/render/load_scan read them; a README.txt beside the scan is not a second scan file, two
-    point files are."""
+    point files are (and are merged)."""
     import shutil
 
     from photoreg.formats import load_scan
@@ -444,12 +450,57 @@ def test_project_scan_is_any_file_the_scan_readers_take(tmp_path, shared_data):
     assert proj.scan_path() == proj.root / "scan" / "site.txt"
     assert len(load_scan(proj.scan_path())) == len(load_scan(pts)) > 0
     shutil.copy(velo, proj.root / "scan" / "000000.bin")
-    with pytest.raises(InputError, match=r"2 scan files \(000000.bin, site.txt\)"):
-        proj.scan_path()
+    said = []
+    assert proj.scan_path(said.append) == proj.root / "scan"
+    assert said and said[0].startswith("scan/ holds 2 scan files (000000.bin, site.txt): merged")
+    assert [f.name for f in proj.scan_files()] == ["000000.bin", "site.txt"]
+    assert len(load_scan(proj.scan_path())) == velo.stat().st_size // 16 + len(load_scan(pts))
     for f in ("000000.bin", "site.txt"):
         (proj.root / "scan" / f).unlink()
     with pytest.raises(InputError, match=r"project has no scan .*'\.bin'"):
         proj.scan_path()  # README.txt alone is no scan
+
+
+def test_project_scan_of_several_station_files_and_the_register_fingerprint(tmp_path):
+    """scan/ with one file per station: scan_path() is scan/ itself and load_scan merges the files; register's input
+    fingerprint covers every file, so adding a station or rewriting one in place runs the steps again (the folder's
+    path and times alone would not show an in-place rewrite); a damaged file among them is named."""
+    import os
+
+    from photoreg.formats import load_scan
+    from photoreg.pipeline import Project, fingerprint
+    from photoreg.pipeline.register import input_files
+
+    proj = Project(tmp_path / "p")
+    scan = proj.root / "scan"
+    scan.mkdir(parents=True)
+    photo = proj.root / "photos" / "IMG_0001.jpg"
+    photo.parent.mkdir()
+    photo.write_bytes(b"\xff\xd8")
+    (scan / "st01.xyz").write_text("412345.125 5412345.5 312.25\n412346.125 5412345.5 312.25\n")
+    (scan / "st02.xyz").write_text("412345.125 5412346.5 312.25\n")
+    assert proj.scan_path() == scan
+    assert [f.name for f in proj.scan_files()] == ["st01.xyz", "st02.xyz"]
+    merged = load_scan(proj.scan_path())
+    assert len(merged) == 3 and merged.xyz[2].tolist() == [412345.125, 5412346.5, 312.25]
+
+    def fp():
+        return fingerprint(input_files([photo], proj.scan_files(), proj.mesh_path()), root=proj.root)
+
+    fp0 = fp()
+    assert fp() == fp0
+    (scan / "st03.xyz").write_text("412347.125 5412346.5 312.25\n")
+    fp1 = fp()
+    assert fp1 != fp0
+    st = (scan / "st02.xyz").stat()
+    dir_times = (scan.stat().st_atime_ns, scan.stat().st_mtime_ns)
+    (scan / "st02.xyz").write_text("412345.125 5412346.5 312.75\n")  # replaced in place: same size, new time
+    os.utime(scan / "st02.xyz", ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
+    os.utime(scan, ns=dir_times)
+    assert (scan / "st02.xyz").stat().st_size == st.st_size and fp() != fp1
+    (scan / "st04.e57").write_text("not an e57")
+    with pytest.raises(InputError, match=r"st04\.e57.*does not start with the E57"):
+        proj.scan_path()
 
 
 def test_register_reads_a_truncated_scan_and_a_broken_mesh_before_sfm(tmp_path):

@@ -264,14 +264,15 @@ def run(args) -> int:
     images = []
     for p in photos if mosaic is None else []:
         images.append(read_image(p, "photo", cv2.IMREAD_COLOR))
-    scan = load_scan(proj.scan_path())  # non-finite points dropped (and counted) by the reader
-    require_points(proj.scan_path(), [scan], "nothing to match the wall's photos to")
+    scan_p = proj.scan_path()  # the file, or scan/ when it holds several (merged)
+    scan = load_scan(scan_p)  # non-finite points dropped (and counted) by the reader
+    require_points(scan_p, [scan], "nothing to match the wall's photos to")
     mesh = read_mesh(mesh_p)
     t0 = time.perf_counter()
     res = process_wall(images, scan, mesh, names=names, intrinsics=intr, manual=manual, config=cfg,
                        mosaic=mosaic, progress=bar("wall"))
     rep = res.report
-    rep["inputs"] = {"photos": names, "scan": str(proj.scan_path()), "mesh": str(mesh_p),
+    rep["inputs"] = {"photos": names, "scan": str(scan_p), "mesh": str(mesh_p),
                      "intrinsics": str(intr_p) if intr_p else None,
                      "control_points": str(args.control_points) if args.control_points else None}
     out = args.out or proj.root / "wall"

@@ -4,7 +4,8 @@ A project folder::
 
     PROJECT/
       photoreg.toml         optional configuration (tables per step, see configs/default.toml)
-      scan/                 the scan file: any format the scan readers take (photoreg.formats.SCAN_SUFFIXES)
+      scan/                 the scan: one file of any format the scan readers take (photoreg.formats.SCAN_SUFFIXES),
+                            or several (one per station, all in one frame, as FARO / Leica exports are), merged
       mesh/                 optional mesh of the scan (PLY/OBJ)
       photos/               the photographs (JPEG/PNG/TIFF)
       work/<NN_step>/       each step's outputs; a step is finished when its folder holds step.json
@@ -122,20 +123,33 @@ class Project:
                                 if nested else ""), path=d, field="photos")
         return out
 
-    def scan_path(self) -> Path:
+    def scan_files(self) -> list[Path]:
+        """The scan files in ``scan/`` (those :func:`photoreg.formats.scan_files` reads: by name, notes and hidden
+        files passed over), each checked by :func:`~photoreg.formats.detect_scan_format`, so a damaged or
+        mislabelled one is named now, not after SfM."""
         from ..formats import SCAN_SUFFIXES, TEXT_SUFFIXES, detect_scan_format, is_scan_candidate
 
         d = self.root / "scan"
-        files = sorted(p for p in d.iterdir() if is_scan_candidate(p)) if d.is_dir() else []
+        files = sorted((p for p in d.iterdir() if is_scan_candidate(p)), key=lambda p: p.name) if d.is_dir() else []
         if not files:
             raise InputError(f"project has no scan (expected scan/ with one of {sorted(SCAN_SUFFIXES)}; "
                              f"{'/'.join(TEXT_SUFFIXES)} files count when they hold lines of numbers)",
                              path=self.root, field="scan")
-        if len(files) > 1:
-            raise InputError(f"scan/ holds {len(files)} scan files ({', '.join(p.name for p in files[:5])}); a project "
-                             "has one (an E57 may hold every station): keep one", path=d, field="scan")
-        detect_scan_format(files[0])  # a damaged or mislabelled file is named now, not after SfM
-        return files[0]
+        for f in files:
+            detect_scan_format(f)
+        return files
+
+    def scan_path(self, say=None, files: list[Path] | None = None) -> Path:
+        """What the scan readers are given: the one scan file, or with several (one per station) the ``scan/``
+        folder, whose files :func:`photoreg.formats.load_scan` reads and merges (said through ``say``, default
+        the log). ``files``: :meth:`scan_files`, when the caller has them already."""
+        files = self.scan_files() if files is None else files
+        if len(files) == 1:
+            return files[0]
+        shown = ", ".join(p.name for p in files[:5]) + (f", … ({len(files) - 5} more)" if len(files) > 5 else "")
+        (say or log.info)(f"scan/ holds {len(files)} scan files ({shown}): merged into one scan (their stations in "
+                          "one frame)")
+        return self.root / "scan"
 
     def mesh_path(self) -> Path | None:
         d = self.root / "mesh"

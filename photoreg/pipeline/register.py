@@ -276,6 +276,13 @@ def _resection_record(res) -> dict:
 
 
 # ------------------------------------------------------------------------------------------- the job
+def input_files(photos: list[Path], scan_files: list[Path], mesh_path: Path | None) -> list[Path]:
+    """The files whose paths, sizes and times are the steps' input fingerprint (:func:`fingerprint`): every photo,
+    every scan file (with several in scan/, each: a file added, replaced or removed runs the steps again, which
+    the folder's own time need not show) and the mesh."""
+    return [*photos, *scan_files] + ([mesh_path] if mesh_path else [])
+
+
 def register_project(root, *, config: RegisterConfig | None = None, force_from: str | None = None,
                      echo=None, progress=None, ground_truth: dict | None = None) -> dict:
     """Run (or resume) the registration of a project folder. Returns the final report dict.
@@ -289,7 +296,9 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
     cfg = config or load_config(project)
     say = echo or (lambda m: log.info("%s", m))
     photos = project.photos()
-    scan_path = project.scan_path()
+    scan_files = project.scan_files()
+    scan_path = project.scan_path(say, files=scan_files)  # the file, or scan/ when it holds several
+    scan_label = scan_path.name if len(scan_files) == 1 else f"scan/ ({len(scan_files)} files)"
     mesh_path = project.mesh_path()
     if force_from:
         if force_from not in STEPS:
@@ -300,7 +309,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         for stale in project.work.glob(".04_control.partial-*"):  # per-photo checkpoints of the control step
             shutil.rmtree(stale, ignore_errors=True)
 
-    inputs = [*photos, scan_path] + ([mesh_path] if mesh_path else [])
+    inputs = input_files(photos, scan_files, mesh_path)
     cfg_d = dataclasses.asdict(cfg)
     fp_prev = fingerprint(inputs, root=project.root, config=cfg_d)
     direct_keys = ("direct_refine", "direct_min_control", "direct_photos", "direct")
@@ -344,7 +353,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
 
     def scan():
         if "scan" not in _scan_cache:
-            say(f"reading scan {scan_path.name}")
+            say(f"reading scan {scan_label}")
             _scan_cache["scan"] = load_scan(scan_path)  # non-finite points dropped (and counted) by the reader
             require_points(scan_path, [_scan_cache["scan"]], "nothing to register the photos to")
         return _scan_cache["scan"]
@@ -412,7 +421,7 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
         from ..resection import locate_photo
 
         if no_match_reason:
-            raise RegistrationError(f"{scan_path.name}: {no_match_reason}; photos cannot be located against it")
+            raise RegistrationError(f"{scan_label}: {no_match_reason}; photos cannot be located against it")
         sc = scan()
         auto = choose_seeds(model, cfg.seeds) if model is not None else [p.name for p in readable]
         in_model = [n for n in manual if model is None or n in model.cameras]
@@ -751,7 +760,8 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
             log.warning("cameras/%s: written for other cameras than this registration's (an earlier run); rewrite "
                         "them with --formats %s", ", ".join(stale), ",".join(stale))
 
-    report = {"project": str(project.root), "scan": scan_path.name, "photos": len(photos),
+    report = {"project": str(project.root), "scan": scan_path.name,
+              **({"scan_files": [f.name for f in scan_files]} if len(scan_files) > 1 else {}), "photos": len(photos),
               "matching_attribute": _attribute,
               "registered": sorted(final_cams), "skipped": skipped, "steps": {
                   "sfm": sfm_summary, "seeds": seeds_summary, "transfer": _brief(transfer_summary),
