@@ -1,4 +1,5 @@
-"""``photoreg info``: a short summary of a scan, mesh or camera file."""
+"""``photoreg info``: a short summary of a scan, mesh or camera file, or of a folder (a camera model, or scan files:
+one per station, merged)."""
 
 from __future__ import annotations
 
@@ -29,6 +30,8 @@ def describe(path) -> dict:
     suf = path.suffix.lower()
     from .formats.cameras import is_camera_model, is_kitti_calib, read_camera_entries
 
+    if path.is_dir() and not (path / "opencv").is_dir() and not _detects_as_cameras(path) and _scan_folder(path):
+        return _describe_scans(path)  # a folder of scan files (one per station), not a camera model
     if is_camera_model(path):
         return _describe_camera_model(path)
     if suf == ".glb":
@@ -48,13 +51,38 @@ def describe(path) -> dict:
                 "bounds_max": hi.tolist(), "normals": m.normals is not None, "colours": m.colors is not None,
                 "uvs": m.uvs is not None, "textures": len(m.textures),
                 "attributes": sorted(m.attributes)}
+    return _describe_scans(path)
+
+
+def _detects_as_cameras(path: Path) -> bool:
+    """Whether the camera readers recognise ``path`` (a COLMAP model, register's cameras/, ...)."""
+    from .formats.cameras import detect_camera_format
+
     try:
-        from .formats import detect_scan_format, list_scan_images, load_scans, require_points
+        detect_camera_format(path)
+    except InputError:
+        return False
+    return True
+
+
+def _scan_folder(path: Path) -> bool:
+    """Whether a folder holds scan files (:func:`photoreg.formats.is_scan_candidate`)."""
+    from .formats import is_scan_candidate
+
+    return any(is_scan_candidate(p) for p in path.iterdir())
+
+
+def _describe_scans(path: Path) -> dict:
+    """A scan file's scans; a folder's: those of all its scan files (file names, stations and points in all)."""
+    try:
+        from .formats import detect_scan_format, list_scan_images, load_scans, require_points, scan_files
     except ImportError as e:  # pragma: no cover - during bootstrap
         raise InputError(f"scan readers unavailable: {e}", path=path) from None
     try:
         scans = load_scans(path)
     except UnknownFormatError as e:  # the scan readers were the last to try: nothing reads the file
+        if path.is_dir():
+            raise  # a scan file of the folder that is none: the error names it
         from .formats.cameras import FORMATS
 
         raise UnknownFormatError(f"not a recognised scan, camera or mesh format. As a scan: {e.message}. Camera "
@@ -62,7 +90,17 @@ def describe(path) -> dict:
                                  f"formats: {', '.join(sorted(MESH_SUFFIXES))}, .ply with faces, .glb", path=path
                                  ) from None
     out = {"type": "scan", "scans": len(scans), "points": int(sum(len(s) for s in scans))}
-    ims = list_scan_images(path) if detect_scan_format(path) == "e57" else []  # an E57 may hold images only
+    if path.is_dir():  # merged by load_scan: every station pose kept, the bounds of all files
+        files = scan_files(path)
+        out["files"] = [f.name for f in files]
+        out["stations"] = sum(len(s.stations) for s in scans)
+        pts = [s.xyz for s in scans if len(s)]
+        if pts:
+            out["bounds_min"] = np.min([p.min(axis=0) for p in pts], axis=0).tolist()
+            out["bounds_max"] = np.max([p.max(axis=0) for p in pts], axis=0).tolist()
+        ims = list_scan_images(path)
+    else:
+        ims = list_scan_images(path) if detect_scan_format(path) == "e57" else []  # an E57 may hold images only
     if not ims:
         require_points(path, scans, "nothing to describe")
     for i, s in enumerate(scans):

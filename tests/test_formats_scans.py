@@ -693,6 +693,35 @@ def test_a_folder_of_files_with_different_attributes_or_no_scan_file(tmp_path, t
         assert str(tmp_path / "none") in str(e.value)
 
 
+def test_info_describes_a_folder_of_scan_files_and_still_a_colmap_model(tmp_path, two_stations):
+    """photoreg info FOLDER of scan files: the merged scan (files, stations, points, bounds at the offset); it said
+    'no camera files recognised in this folder'. A COLMAP text model (its points3D.txt holds lines of numbers, as a
+    text scan does) is still described as cameras."""
+    from photoreg.camera import Camera
+    from photoreg.formats.colmap import write_colmap_text
+    from photoreg.info import describe
+    from photoreg.synthetic import write_scan_file
+
+    a, b = two_stations
+    write_scan_file(tmp_path / "site" / "st01.ply", a)
+    write_scan_file(tmp_path / "site" / "st02.ply", b)
+    d = describe(tmp_path / "site")
+    assert d["type"] == "scan" and d["files"] == ["st01.ply", "st02.ply"] and d["scans"] == 2
+    assert d["stations"] == 2 and d["points"] == len(a) + len(b)
+    lo = np.minimum(a.xyz.min(axis=0), b.xyz.min(axis=0))
+    assert np.abs(np.asarray(d["bounds_min"]) - lo).max() < 1e-9
+    assert d["scan 1"]["source"] == str(tmp_path / "site" / "st02.ply")
+    cams = [Camera.look_at([0, 0, 0], [0, 0, 5], up=(0, -1, 0), width=640, height=480, f=500.0, name=f"im{k}.jpg")
+            for k in range(2)]
+    write_colmap_text(tmp_path / "model", cams, points3d=np.random.default_rng(0).normal(size=(20, 3)),
+                      colors=np.full((20, 3), 128, np.uint8))
+    from photoreg.formats import is_scan_candidate
+
+    assert is_scan_candidate(tmp_path / "model" / "points3D.txt")  # the case that must not turn it into a scan
+    d = describe(tmp_path / "model")
+    assert d["type"] == "cameras" and d["format"] == "colmap" and d["count"] == 2
+
+
 # --------------------------------------------------------------------------- damaged text scans, non-finite points
 def _ptx_text(matrix_rows, points) -> str:
     head = [str(len(points)), "1", "0 0 0", "1 0 0", "0 1 0", "0 0 1", *matrix_rows]
