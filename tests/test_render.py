@@ -622,6 +622,34 @@ def test_cli_render_says_every_file_it_wrote(tmp_path, caplog):
         assert ("_overlay.png" in said) == bool(extra), line
 
 
+def test_cli_render_and_pick_take_a_folder_of_scan_files(tmp_path, capsys):
+    """render SCAN and pick take a folder of scan files (one per station) with no option of their own: the render
+    shows both files' points and pick gives back a point of the second file in its georeferenced float64
+    coordinates. render said 'not a file (a scan file is expected)'."""
+    from photoreg.cli import main
+    from photoreg.formats import load_scan
+    from photoreg.synthetic import write_scan_file
+
+    scan, n_near = _two_planes(n_far=50_000, offset=GEO)
+    write_scan_file(tmp_path / "site" / "a_far.ply", scan.subset(np.arange(n_near, len(scan))))
+    write_scan_file(tmp_path / "site" / "b_near.ply", scan.subset(np.arange(n_near)))
+    cam = _plate_camera(offset=GEO, w=320, h=240, f=350)
+    (tmp_path / "cam.json").write_text(json.dumps(cam.to_dict()))
+    assert main(["-q", "render", str(tmp_path / "site"), "--camera", str(tmp_path / "cam.json"),
+                 "--out", str(tmp_path / "out")]) == 0
+    idx = np.load(tmp_path / "out" / "plate_index.npy")
+    merged = load_scan(tmp_path / "site")
+    assert len(merged) == len(scan)
+    u, v = 160, 120  # the near plate, in front: a point of the second file (b_near.ply)
+    j = int(idx[v, u])
+    assert j >= len(scan) - n_near
+    capsys.readouterr()
+    assert main(["-q", "pick", str(tmp_path / "out" / "plate.json"), f"{u},{v}"]) == 0
+    row = capsys.readouterr().out.strip().splitlines()[1].split(",")
+    assert int(row[5]) == j and np.abs(np.array([float(x) for x in row[2:5]]) - merged.xyz[j]).max() < 1e-6
+    assert abs(float(row[2]) - GEO[0]) < 1 and abs(float(row[4]) - (GEO[2] + 3.0)) < 1e-6
+
+
 def test_cli_render_write_failure_names_the_file_and_the_os_reason(tmp_path, capsys):
     """cv2.imwrite only returns False: the error was 'cannot write image' without a reason (and a failing
     clean-up of the temporary name was an OSError traceback)."""

@@ -34,7 +34,7 @@ log = logging.getLogger(__name__)
 def add_arguments(p) -> None:
     p.add_argument("image", type=Path, help="the photo (JPEG, PNG, TIFF)")
     p.add_argument("--scan", type=Path, required=True, help="laser scan (E57, PTX, LAS/LAZ, PLY, PTS, "
-                   "KITTI Velodyne .bin)")
+                   "KITTI Velodyne .bin), or a folder of scan files (one per station, in one frame: merged)")
     p.add_argument("--mesh", type=Path, help="mesh of the scan (PLY/OBJ): visibility for the renders")
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--init", type=Path, help="approximate camera (JSON camera, a Strecha .camera file or "

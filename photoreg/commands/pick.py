@@ -27,7 +27,7 @@ log = logging.getLogger(__name__)
 def add_arguments(p) -> None:
     p.add_argument("render", type=Path, help="the .json that photoreg render wrote (STEM.json)")
     p.add_argument("pixels", nargs="+", help="render pixels U,V (OpenCV convention: (0,0) is the top-left pixel)")
-    p.add_argument("--scan", type=Path, help="the scan file (default: the one the render names)")
+    p.add_argument("--scan", type=Path, help="the scan file or folder (default: the one the render names)")
     p.add_argument("--radius", type=number(float, ge=0), default=2.0, help="search radius (px) around an empty pixel")
     p.add_argument("--out", type=Path, help="write the rows to this CSV (default: print them)")
 
@@ -66,10 +66,11 @@ def run(args) -> int:
         what = f"{index.dtype} array of shape {index.shape}" if isinstance(index, np.ndarray) else type(index).__name__
         raise InputError(f"the index map is a {what}; expected the 2-D integer array render writes: render again",
                          path=index_path)
-    scan_path = args.scan or Path(meta.get("scan", ""))
-    if not args.scan and not scan_path.is_absolute() and (meta_path.parent / scan_path).is_file():
+    named = meta.get("scan") if isinstance(meta.get("scan"), str) else ""
+    scan_path = args.scan or Path(named)
+    if not args.scan and named and not scan_path.is_absolute() and (meta_path.parent / scan_path).exists():
         scan_path = meta_path.parent / scan_path  # an older render: relative to where it was run
-    if not scan_path or not Path(scan_path).is_file():
+    if not (args.scan or named) or not Path(scan_path).exists():  # a file, or a folder of scan files
         raise InputError(f"the scan it names ({meta.get('scan')!r}) is not found here; give --scan", path=meta_path,
                          field="scan")
     uv = _pixels(args.pixels)

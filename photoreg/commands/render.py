@@ -33,7 +33,8 @@ log = logging.getLogger(__name__)
 
 
 def add_arguments(p) -> None:
-    p.add_argument("scan", type=Path, help="scan file (E57, PTX, LAS/LAZ, PLY, PTS, KITTI .bin)")
+    p.add_argument("scan", type=Path, help="scan file (E57, PTX, LAS/LAZ, PLY, PTS, KITTI .bin), or a folder of "
+                   "them (one per station, in one frame: merged)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--camera", type=Path, help="camera file or folder: our JSON (Camera.to_dict, a list, "
                    "ground_truth.json), COLMAP, Metashape XML, Bundler, OpenMVS, register's cameras/<format>, ...")
