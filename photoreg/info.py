@@ -75,7 +75,14 @@ def _scan_folder(path: Path) -> bool:
 def _describe_scans(path: Path) -> dict:
     """A scan file's scans; a folder's: those of all its scan files (file names, stations and points in all)."""
     try:
-        from .formats import detect_scan_format, list_scan_images, load_scans, require_points, scan_files
+        from .formats import (
+            detect_scan_format,
+            distinct_stations,
+            list_scan_images,
+            load_scans,
+            require_points,
+            scan_files,
+        )
     except ImportError as e:  # pragma: no cover - during bootstrap
         raise InputError(f"scan readers unavailable: {e}", path=path) from None
     try:
@@ -93,7 +100,7 @@ def _describe_scans(path: Path) -> dict:
     if path.is_dir():  # merged by load_scan: every station pose kept, the bounds of all files
         files = scan_files(path)
         out["files"] = [f.name for f in files]
-        out["stations"] = sum(len(s.stations) for s in scans)
+        out["stations"] = len(distinct_stations([t for s in scans for t in s.stations]))  # as load_scan merges them
         pts = [s.xyz for s in scans if len(s)]
         if pts:
             out["bounds_min"] = np.min([p.min(axis=0) for p in pts], axis=0).tolist()

@@ -448,6 +448,42 @@ def test_merged_multi_station_scan_keeps_its_stations_as_viewpoints(grotto):
     assert dr < 0.05 and dc < 0.005, (dr, dc)
 
 
+def test_locate_photo_against_a_folder_of_station_files_at_a_georeferenced_offset(grotto, tmp_path):
+    """A FARO / Leica style export at UTM coordinates: the grotto's station cut into two files (by azimuth, as an
+    export split by size) and a second station in a third, all in one frame, in one folder. load_scan(folder)
+    merges them (every point float64, the shared station once, the other kept) and the photo is located from the
+    station panoramas as from one file (measured 0.026°, 1.5 mm, RMSE 0.39 px, 766 inliers). load_scan raised
+    'not a file' on a folder."""
+    import dataclasses
+
+    from photoreg.formats import load_scan
+    from photoreg.synthetic import write_scan_file
+
+    st2 = grotto.scan.station.copy()
+    st2[:3, 3] += [0.9, 0.4, 0.0]
+    second = grotto.simulate_scan(st2, step_deg=0.6, name="station_1")
+    west = grotto.scan.grid[:, 1] < grotto.scan.grid_shape[1] // 2
+    parts = {"st01_a.ply": grotto.scan.subset(west), "st01_b.ply": grotto.scan.subset(~west), "st02.ply": second}
+    for name, part in parts.items():
+        st = part.station.copy()
+        st[:3, 3] += GEO
+        write_scan_file(tmp_path / "scan" / name, dataclasses.replace(part, xyz=part.xyz + GEO, station=st))
+    scan = load_scan(tmp_path / "scan")
+    assert len(scan) == len(grotto.scan) + len(second) and scan.xyz.dtype == np.float64
+    expect = np.concatenate([p.xyz for p in parts.values()]) + GEO
+    assert np.abs(scan.xyz - expect).max() < 1e-9
+    assert scan.station is None and len(scan.stations) == 2
+    assert np.abs(scan.stations[0][:3, 3] - (grotto.scan.station[:3, 3] + GEO)).max() < 1e-9
+    assert np.abs(scan.stations[1][:3, 3] - (st2[:3, 3] + GEO)).max() < 1e-9
+    i = 4
+    gt = grotto.cameras[i]
+    r = locate_photo(grotto.photos[i], scan, intrinsics=gt.copy(R=np.eye(3), t=np.zeros(3)), station=True,
+                     config=LocateConfig(resection=CALIBRATED.resection))
+    assert [c["kind"] for c in r.report["locate"]["seed"]["candidates"]][:1] == ["station 1"]
+    dr, dc = r.camera.pose_error(gt.shifted(-GEO))
+    assert dr < 0.05 and dc < 0.005 and r.rmse_px < 0.6, (dr, dc, r.rmse_px)
+
+
 def test_viewpoint_search_stops_at_its_time_limit(grotto):
     """A photo of something else (noise) with a limit: one candidate is tried, then the search stops and the
     error says why (register gives each photo SfM could not place 300 s by default)."""

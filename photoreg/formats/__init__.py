@@ -374,7 +374,8 @@ def load_scan(path, merge: bool = True) -> Scan:
     Merging keeps intensity / colour / normals only when every scan has them (with a warning
     otherwise), drops grid and station, joins the intensity ranges and keeps every image and every station
     pose (``stations``). A folder of scan files: the scans of all its files merged the same way (named after
-    the folder, its ``source``); a folder of one file with one scan gives that scan.
+    the folder, its ``source``), a station pose that several files share kept once; a folder of one file with
+    one scan gives that scan.
     """
     path = Path(path)
     folder = path.is_dir()
@@ -389,8 +390,22 @@ def load_scan(path, merge: bool = True) -> Scan:
         raise InputError(f"the {'folder' if folder else 'file'} holds {len(scans)} scans; use load_scans() or "
                          "merge=True", path=path)
     if folder:
-        return merge_scans(scans, name=path.name, source=str(path))
+        merged = merge_scans(scans, name=path.name, source=str(path))
+        merged.stations = distinct_stations(merged.stations)
+        return merged
     return merge_scans(scans, name=path.stem)
+
+
+def distinct_stations(stations: list) -> list:
+    """Station poses (4×4) with repeats dropped (equal within 1e-6): a station split over several files (an export
+    cut by size) is one viewpoint."""
+    import numpy as np
+
+    kept: list = []
+    for t in stations:
+        if not any(np.allclose(t, k, rtol=0.0, atol=1e-6) for k in kept):
+            kept.append(t)
+    return kept
 
 
 def _has_images(path: Path) -> bool:
