@@ -11,7 +11,8 @@ from .scan import Scan, ScanImage  # noqa: E402
 
 
 def load_scan(path, merge: bool = True):
-    """Read a scan file (E57, PTX, LAS/LAZ, PLY, PTS); see :mod:`photoreg.formats`."""
+    """Read a scan file (E57, PTX, LAS/LAZ, PLY, PTS, KITTI .bin), or a folder of them (merged); see
+    :mod:`photoreg.formats`."""
     from .formats import load_scan as _load
 
     return _load(path, merge=merge)
