@@ -824,3 +824,33 @@ def test_a_scan_whose_points_are_all_non_finite_is_refused(tmp_path, caplog):
             assert f"all {n} points have non-finite" in str(ei.value)
     PlyData([PlyElement.describe(np.zeros(0, dtype=v.dtype), "vertex")]).write(str(tmp_path / "zero.ply"))
     assert len(load_scan(tmp_path / "zero.ply")) == 0
+
+
+def test_scans_on_different_intensity_scales_are_merged_on_one(two_stations, caplog):
+    """Station files on clearly different intensity scales (an E57's 0–1 reflectance beside a 16-bit LAS export) are
+    each mapped to 0–1 by their own range before merging, with a warning naming the scales: merged as read, a render
+    of the merged scan stretched over the view showed the 0–1 station's points black. One scale: values unchanged."""
+    import dataclasses
+
+    from photoreg.camera import Camera
+    from photoreg.formats import merge_scans
+    from photoreg.render import render_pinhole
+
+    a, b = two_stations
+    a = dataclasses.replace(a, intensity_range=(0.0, 1.0))
+    b16 = dataclasses.replace(b, intensity=(b.intensity * 65535.0).astype(np.float32), intensity_range=(0.0, 65535.0))
+    same = merge_scans([a, dataclasses.replace(b, intensity_range=(0.0, 1.0))])
+    assert np.array_equal(same.intensity, np.concatenate([a.intensity, b.intensity])) and same.intensity_range == (0, 1)
+    with caplog.at_level(logging.WARNING):
+        merged = merge_scans([a, b16])
+    assert merged.intensity_range == (0.0, 1.0)
+    assert np.abs(merged.intensity[len(a):] - b.intensity).max() < 1e-5
+    assert np.abs(merged.intensity[:len(a)] - a.intensity).max() < 1e-6
+    assert any("different scales" in r.getMessage() and "65535" in r.getMessage() for r in caplog.records)
+    # what it is for: in a render of the merged scan both stations' points have their contrast
+    eye = a.station[:3, 3]
+    cam = Camera.look_at(eye, eye + np.array([1.0, 0.3, -0.1]), width=320, height=240, fov_deg=70.0)
+    r = render_pinhole(merged, cam)
+    from_a = r.mask & (r.index >= 0) & (r.index < len(a))
+    assert from_a.sum() > 1000
+    assert np.median(r.image_u8[from_a]) > 40  # as read, the 0–1 station was stretched against 0–65535: ~0

@@ -431,10 +431,43 @@ def merge_scans(scans: list[Scan], name: str = "", source: str | None = None) ->
     merged = Scan.concatenate(scans, name=name)
     if source:
         merged.source = source
-    ranges = [s.intensity_range for s in scans]
-    if merged.intensity is not None and all(r is not None for r in ranges):
-        merged.intensity_range = (float(min(r[0] for r in ranges)), float(max(r[1] for r in ranges)))
+    if merged.intensity is not None:
+        _merge_intensity_scales(scans, merged, where)
     return merged
+
+
+def _intensity_span(s: Scan) -> tuple[float, float]:
+    """A scan's intensity scale: its declared limits, else the range of its values."""
+    if s.intensity_range is not None:
+        return float(s.intensity_range[0]), float(s.intensity_range[1])
+    import numpy as np
+
+    v = s.intensity[np.isfinite(s.intensity)] if len(s) else np.zeros(1, np.float32)
+    return (float(v.min()), float(v.max())) if len(v) else (0.0, 1.0)
+
+
+def _merge_intensity_scales(scans: list[Scan], merged: Scan, where) -> None:
+    """The merged scan's intensity scale. Scans on one scale (one scanner's export) keep their values, with the
+    union of their declared limits. Scans on clearly different scales (spans more than 4× apart: an E57's 0–1
+    reflectance beside a LAS file's 0–65535, 8-bit beside 16-bit) are each mapped to 0–1 by their own limits
+    (declared, else their values' range), with a warning: merged as read, the render's contrast stretch over a view
+    would show the small-scale scan's points black."""
+    spans = [_intensity_span(s) for s in scans]
+    widths = [max(b - a, 1e-12) for a, b in spans]
+    if max(widths) <= 4.0 * min(widths):
+        ranges = [s.intensity_range for s in scans]
+        if all(r is not None for r in ranges):
+            merged.intensity_range = (float(min(r[0] for r in ranges)), float(max(r[1] for r in ranges)))
+        return
+    o = 0
+    for s, (a, _), w in zip(scans, spans, widths):
+        n = len(s)
+        merged.intensity[o:o + n] = (merged.intensity[o:o + n] - a) / w
+        o += n
+    merged.intensity_range = (0.0, 1.0)
+    log.warning("%s: the scans' intensities are on different scales (%s); each is mapped to 0–1 by its own range",
+                where, ", ".join(f"{Path(s.source).name if s.source else s.name or i}: {a:g}–{b:g}"
+                                 for i, (s, (a, b)) in enumerate(zip(scans, spans))))
 
 
 def list_scan_images(path) -> list[ScanImage]:
