@@ -263,6 +263,40 @@ def test_packing_respects_page_limit_and_lowers_texel_scale(plane):
         pack_charts(ch, max_page=1000)
 
 
+def test_charts_over_four_pages_of_area_pack_and_large_scales_drop_until_charts_fit(plane):
+    mesh, cams, photos = plane
+    views = prepare_views(cams, photos)
+    vis = visibility(mesh, views)
+    pairs, _ = face_adjacency(mesh.faces)
+    labels = np.arange(mesh.n_faces) % len(cams)
+    labels[~vis.visible[np.arange(mesh.n_faces), labels]] = -1
+    # every chart fits a 256² page but together they exceed 4 pages of area: the first candidate page side was
+    # above max_page, none was tried, and pack_charts failed with a TypeError
+    ch = build_charts(mesh, labels, views.cameras, pairs, scale=1.0, padding=8)
+    assert (ch.bbox[:, 2:] - ch.bbox[:, :2]).max() <= 256 and ch.report["chart_texels"] > 4 * 256 ** 2
+    pk = pack_charts(ch, max_page=256, merge=False)
+    assert pk.report["pages"] >= 5 and all(w <= 256 and h <= 256 for w, h in pk.page_sizes)
+    for p, (w, h) in enumerate(pk.page_sizes):
+        occ = np.zeros((h, w), np.int32)
+        for c in np.flatnonzero(pk.chart_page == p):
+            x, y = pk.chart_offset[c]
+            cw, chh = ch.bbox[c, 2] - ch.bbox[c, 0], ch.bbox[c, 3] - ch.bbox[c, 1]
+            assert x + cw <= w and y + chh <= h
+            occ[y:y + chh, x:x + cw] += 1
+        assert occ.max() <= 1
+    res = texture_mesh(mesh, cams, photos, TextureConfig(max_page=256, padding=8, blend=False, level=False),
+                       labels=labels, vis=vis)
+    assert res.report["packing"]["pages"] >= 5
+    # a texel scale of 4 (1280 px charts): lowered until every chart fits a 256² page (eight steps of 0.9 left
+    # charts of 465 texels and an error)
+    for sel in ("cost", "region"):
+        res = texture_mesh(mesh, cams, photos, TextureConfig(max_page=256, texel_scale=4.0, blend=False,
+                                                             level=False, selection=sel), vis=vis)
+        assert 0.5 < res.report["texel_scale"] < 4.0
+        assert (res.charts.bbox[:, 2:] - res.charts.bbox[:, :2]).max() <= 256
+        assert all(w <= 256 and h <= 256 for w, h in res.report["packing"]["page_sizes"])
+
+
 def test_manual_uv_edit_moves_uvs_with_falloff(plane):
     mesh, cams, photos = plane
     base = texture_mesh(mesh, cams, photos, TextureConfig(max_page=1024, blend=False, level=False))

@@ -163,14 +163,19 @@ def texture_mesh(mesh: Mesh, cameras, images, config: TextureConfig | None = Non
                                      radius_px=cfg.adjust_radius_px, max_shift_px=cfg.adjust_max_shift_px)
         uv_off = auto if uv_off is None else uv_off + auto
         t = lap("adjust", t)
-    for _ in range(8):
+    for _ in range(16):
         charts = build_charts(mesh, labels, views.cameras, pairs, scale=scale, padding=cfg.padding,
                               uv_offsets=uv_off)
         need = charts.report["chart_texels"]
-        limit_side = charts.n_charts and int((charts.bbox[:, 2:] - charts.bbox[:, :2]).max()) > cfg.max_page
-        if need <= cfg.max_texels and not limit_side:
+        side = int((charts.bbox[:, 2:] - charts.bbox[:, :2]).max()) if charts.n_charts else 0
+        if need <= cfg.max_texels and side <= cfg.max_page:
             break
-        f = min(np.sqrt(cfg.max_texels / max(need, 1)), 0.95) if need > cfg.max_texels else 0.9
+        f = 0.95
+        if need > cfg.max_texels:
+            f = min(f, np.sqrt(cfg.max_texels / max(need, 1)))
+        if side > cfg.max_page:  # the padding (and the rounding) does not scale with the texels
+            fixed = 2 * cfg.padding + 2
+            f = min(f, max(cfg.max_page - fixed, 1) / max(side - fixed, 1))
         scale *= f
         log.info("texel scale lowered to %.3f to fit %.0f texels / pages of %d", scale, cfg.max_texels, cfg.max_page)
     t = lap("charts", t)

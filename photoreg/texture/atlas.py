@@ -252,7 +252,9 @@ def pack_charts(charts: Charts, *, max_page: int = 8192, n_fill: int = 0, fill_c
     # candidate page sides (powers of two up to max_page): keep the packing of least total page area
     total = int((sizes[:, 0] * sizes[:, 1]).sum())
     best = None
-    side = max(min_page, _pow2(int(np.sqrt(total))) // 2, _pow2(int(sizes.max())))
+    # start near the square side of the total area, but never above max_page (beyond 4·max_page² texels that
+    # start was larger than every candidate, and no packing was tried)
+    side = min(max_page, max(min_page, _pow2(int(np.sqrt(total))) // 2, _pow2(int(sizes.max()))))
     while side <= max_page:
         pg, off, used = _shelf_pack(sizes, side)
         ps = [(min(side, max(min_page, _pow2(w))), min(side, max(min_page, _pow2(h)))) for w, h in used]
