@@ -283,6 +283,7 @@ def _read_obj(path: Path) -> Mesh:
     textures: list = []
     mtl_maps: dict[str, tuple[Path, int, str | None, list[float] | None]] = {}
     lost_textures = False
+    normal_per_vertex = True  # every face corner names the vn of its v's index (as written here)
     current = -1
     base = path.parent
     try:
@@ -309,6 +310,9 @@ def _read_obj(path: Path) -> Mesh:
                 ti = [int(p[1]) if len(p) > 1 and p[1] else 0 for p in idx]
                 vi = [i - 1 if i > 0 else len(v) + i for i in vi]
                 ti = [i - 1 if i > 0 else (len(vt) + i if i < 0 else -1) for i in ti]
+                ni = [int(p[2]) if len(p) > 2 and p[2] else 0 for p in idx]
+                ni = [i - 1 if i > 0 else (len(vn) + i if i < 0 else -1) for i in ni]
+                normal_per_vertex &= ni == vi
                 for k in range(1, len(vi) - 1):
                     faces.append((vi[0], vi[k], vi[k + 1]))
                     fuv.append((ti[0], ti[k], ti[k + 1]))
@@ -352,8 +356,9 @@ def _read_obj(path: Path) -> Mesh:
             log.warning("%s: read without its textures (material(s) %s have no map_Kd or Kd colour)", path,
                         ", ".join(repr(m) for m, k in materials.items() if textures[k] is None))
         textures = []
-    return Mesh(np.asarray(v, dtype=np.float64), faces_a, uvs=uvs, face_uvs=face_uvs, face_material=fm,
-                textures=textures, source=str(path))
+    normals = np.asarray(vn, dtype=np.float32) if vn and len(vn) == len(v) and normal_per_vertex else None
+    return Mesh(np.asarray(v, dtype=np.float64), faces_a, normals=normals, uvs=uvs, face_uvs=face_uvs,
+                face_material=fm, textures=textures, source=str(path))
 
 
 def _read_texture(tex: tuple, material: str, base: Path):
@@ -455,6 +460,9 @@ def _write_obj(path: Path, mesh: Mesh, texture_name: str | None) -> None:
     body.append(_fmt_rows("v", mesh.vertices, "%.17g"))
     if textured:
         body.append(_fmt_rows("vt", mesh.uvs, "%.10f"))
+    normals = unit_normals(mesh)
+    if normals is not None:  # one vn per vertex, same index as its v (smooth shading in viewers)
+        body.append(_fmt_rows("vn", normals, "%.7g"))
     f1 = mesh.faces + 1
     if textured:
         t1 = mesh.face_uvs + 1
@@ -465,7 +473,12 @@ def _write_obj(path: Path, mesh: Mesh, texture_name: str | None) -> None:
                 continue
             body.append(f"usemtl material_{k}")
             arr = np.stack([f1[sel, 0], t1[sel, 0], f1[sel, 1], t1[sel, 1], f1[sel, 2], t1[sel, 2]], axis=1)
-            body.append("\n".join(f"f {a}/{b} {c}/{d} {e}/{g}" for a, b, c, d, e, g in arr.tolist()))
+            if normals is not None:
+                body.append("\n".join(f"f {a}/{b}/{a} {c}/{d}/{c} {e}/{g}/{e}" for a, b, c, d, e, g in arr.tolist()))
+            else:
+                body.append("\n".join(f"f {a}/{b} {c}/{d} {e}/{g}" for a, b, c, d, e, g in arr.tolist()))
+    elif normals is not None:
+        body.append("\n".join(f"f {a}//{a} {b}//{b} {c}//{c}" for a, b, c in f1.tolist()))
     else:
         body.append(_fmt_rows("f", f1, "%d"))
     tmp = _atomic_path(path)
@@ -473,6 +486,22 @@ def _write_obj(path: Path, mesh: Mesh, texture_name: str | None) -> None:
     for t, final in written:
         os.replace(t, final)
     os.replace(tmp, path)
+
+
+def unit_normals(mesh: Mesh) -> np.ndarray | None:
+    """The mesh's vertex normals as unit float32 vectors (None without normals); a zero or non-finite normal is
+    replaced by the area-weighted normal of the vertex's faces (exporters need unit normals: glTF requires them)."""
+    if mesh.normals is None or len(mesh.normals) != mesh.n_vertices:
+        return None
+    n = np.asarray(mesh.normals, np.float64)
+    ln = np.linalg.norm(n, axis=1)
+    bad = ~(np.isfinite(ln) & (ln > 1e-12))
+    n = n / np.where(bad, 1.0, ln)[:, None]
+    if bad.any():
+        n[bad] = mesh.vertex_normals()[bad]
+        still = np.linalg.norm(n, axis=1) < 0.5  # vertices of no (or only degenerate) face
+        n[still] = (0.0, 0.0, 1.0)
+    return n.astype(np.float32)
 
 
 def _fmt_rows(tag: str, arr, fmt: str) -> str:

@@ -386,6 +386,72 @@ def test_obj_and_glb_load_in_trimesh_and_open3d(plane, tmp_path):
     assert all(v["byteOffset"] + v["byteLength"] <= blen and v["byteOffset"] % 4 == 0 for v in js["bufferViews"])
 
 
+def test_obj_and_glb_keep_the_mesh_vertex_normals(plane, tmp_path):
+    import open3d as o3d
+    import trimesh
+
+    from photoreg.mesh import read_mesh
+    from photoreg.texture.export import Z_UP_TO_GLTF
+
+    mesh, cams, photos = plane
+    mesh = mesh.copy()
+    # normals of a dome over the plane (smooth shading differs from the flat face normal), not unit length as stored
+    n = np.column_stack([0.4 * mesh.vertices[:, 0], 0.4 * mesh.vertices[:, 1], np.ones(mesh.n_vertices)]) * 3.0
+    mesh.normals = n
+    unit = n / np.linalg.norm(n, axis=1, keepdims=True)
+    res = texture_mesh(mesh, cams, photos, TextureConfig(max_page=1024, blend=False))
+    obj = export_obj(res.mesh, tmp_path / "m.obj")
+    text = obj.read_text().splitlines()
+    assert sum(ln.startswith("vn ") for ln in text) == mesh.n_vertices
+    f = next(ln for ln in text if ln.startswith("f "))
+    assert all(len(c.split("/")) == 3 and c.split("/")[0] == c.split("/")[2] for c in f.split()[1:])
+    back = read_mesh(obj)  # the project's reader: same faces, uvs and normals
+    assert back.n_faces == mesh.n_faces and back.uvs is not None
+    assert np.allclose(back.normals, unit, atol=1e-6)
+    sc = trimesh.load(obj, process=False)  # a scene of one mesh per material (force="mesh" drops the normals)
+    parts = list(sc.geometry.values()) if isinstance(sc, trimesh.Scene) else [sc]
+    assert sum(len(t.faces) for t in parts) == mesh.n_faces
+    for t in parts:
+        near = np.argmin(((t.vertices[:, None, :2] - mesh.vertices[None, :, :2]) ** 2).sum(-1), axis=1)
+        assert np.allclose(t.vertex_normals, unit[near], atol=1e-5)
+    o = o3d.io.read_triangle_mesh(str(obj), True)
+    assert o.has_vertex_normals() and len(o.triangles) == mesh.n_faces
+    on = np.asarray(o.vertex_normals)
+    near = np.argmin(((np.asarray(o.vertices)[:, None, :2] - mesh.vertices[None, :, :2]) ** 2).sum(-1), axis=1)
+    assert np.allclose(on, unit[near], atol=1e-5)
+    # GLB: a NORMAL accessor (float32 VEC3, one per POSITION) in every primitive, unit, turned z up → y up
+    glb = export_glb(res.mesh, tmp_path / "m.glb")
+    b = glb.read_bytes()
+    jl = int(np.frombuffer(b[12:16], "<u4")[0])
+    js = json.loads(b[20:20 + jl])
+    binb = b[20 + jl + 8:]
+    blen = js["buffers"][0]["byteLength"]
+    assert len(binb) >= blen
+    for prim in js["meshes"][0]["primitives"]:
+        assert set(prim["attributes"]) == {"POSITION", "TEXCOORD_0", "NORMAL"}
+    acc = js["accessors"]
+    pa, na = acc[prim["attributes"]["POSITION"]], acc[prim["attributes"]["NORMAL"]]
+    assert na["componentType"] == 5126 and na["type"] == "VEC3" and na["count"] == pa["count"]
+    assert "min" in pa and "max" in pa
+    for a in acc:
+        v = js["bufferViews"][a["bufferView"]]
+        size = {"VEC3": 12, "VEC2": 8, "SCALAR": 4}[a["type"]]
+        assert v["byteOffset"] + v["byteLength"] <= blen and a["count"] * size <= v["byteLength"]
+    def arr(a):
+        v = js["bufferViews"][a["bufferView"]]
+        return np.frombuffer(binb[v["byteOffset"]:v["byteOffset"] + v["byteLength"]], "<f4").reshape(-1, 3)
+    pos = arr(pa).astype(float) + js["nodes"][0]["translation"]
+    nrm = arr(na).astype(float)
+    assert np.allclose(np.linalg.norm(nrm, axis=1), 1, atol=1e-6)
+    src = pos @ Z_UP_TO_GLTF  # back to the scan frame
+    near = np.argmin(((src[:, None, :2] - mesh.vertices[None, :, :2]) ** 2).sum(-1), axis=1)
+    assert np.allclose(nrm, unit[near] @ Z_UP_TO_GLTF.T, atol=1e-5)
+    g = trimesh.load(glb, force="mesh", process=False)
+    assert len(g.faces) == mesh.n_faces
+    og = o3d.io.read_triangle_model(str(glb))
+    assert all(m.mesh.has_vertex_normals() for m in og.meshes)
+
+
 def test_cli_texture_json_cameras(plane, tmp_path, caplog):
     mesh, cams, photos = plane
     from photoreg.cli import main

@@ -2,7 +2,8 @@
 
 OBJ goes through :func:`photoreg.mesh.write_mesh` (atomic; ``Kd 1 1 1`` white diffuse so viewers
 do not darken the texture). The GLB is written here: one node, one mesh with one primitive per
-page (POSITION float32, TEXCOORD_0 float32 with glTF's top-left origin, uint32 indices), PNG
+page (POSITION float32, TEXCOORD_0 float32 with glTF's top-left origin, NORMAL float32 (unit) where the mesh
+has vertex normals, uint32 indices), PNG
 images embedded in the binary chunk, unlit-friendly materials (metallic 0, roughness 1). The mesh
 is centred before the float32 conversion and the node carries the offset as its translation, so
 georeferenced coordinates keep their precision.
@@ -18,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..mesh import Mesh, write_mesh
+from ..mesh import Mesh, unit_normals, write_mesh
 
 __all__ = ["export_obj", "export_glb"]
 
@@ -100,6 +101,14 @@ def export_glb(mesh: Mesh, path, *, z_up: bool = True) -> Path:
                       "max": pos.max(0).tolist() if len(pos) else [0, 0, 0]})
     bv = add(uv.tobytes(), 34962)
     accessors.append({"bufferView": bv, "componentType": 5126, "count": len(uv), "type": "VEC2"})
+    attributes = {"POSITION": 0, "TEXCOORD_0": 1}
+    normals = unit_normals(mesh)
+    if normals is not None:  # turned like the positions, renormalised after the float32 rounding
+        nrm = normals[vid].astype(np.float64) @ turn.T
+        nrm = (nrm / np.linalg.norm(nrm, axis=1, keepdims=True)).astype(np.float32)
+        bv = add(nrm.tobytes(), 34962)
+        accessors.append({"bufferView": bv, "componentType": 5126, "count": len(nrm), "type": "VEC3"})
+        attributes["NORMAL"] = len(accessors) - 1
     prims, images, textures, materials = [], [], [], []
     for k, page in enumerate(mesh.textures):
         sel = np.flatnonzero(mat == k)
@@ -116,7 +125,7 @@ def export_glb(mesh: Mesh, path, *, z_up: bool = True) -> Path:
         materials.append({"name": f"material_{k}", "doubleSided": True,
                           "pbrMetallicRoughness": {"baseColorTexture": {"index": len(textures) - 1},
                                                    "metallicFactor": 0.0, "roughnessFactor": 1.0}})
-        prims.append({"attributes": {"POSITION": 0, "TEXCOORD_0": 1}, "indices": ia,
+        prims.append({"attributes": dict(attributes), "indices": ia,
                       "material": len(materials) - 1, "mode": 4})
     gltf = {"asset": {"version": "2.0", "generator": "photoreg"}, "scene": 0, "scenes": [{"nodes": [0]}],
             "nodes": [{"mesh": 0, "name": "textured", "translation": [float(x) for x in offset]}],
