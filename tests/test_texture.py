@@ -498,6 +498,26 @@ def test_cli_texture_json_cameras(plane, tmp_path, caplog):
     assert "name an image in a sub-folder" not in caplog.text
 
 
+def test_single_view_texture_prints_no_seams_and_writes_strict_json(plane, tmp_path, capsys):
+    mesh, cams, photos = plane
+    from photoreg.cli import main
+    from photoreg.mesh import write_mesh
+
+    write_mesh(tmp_path / "mesh.ply", mesh)
+    (tmp_path / "images").mkdir()
+    cv2.imwrite(str(tmp_path / "images" / "v2.png"), photos[2])
+    (tmp_path / "cameras.json").write_text(json.dumps([cams[2].to_dict()]))
+    out = tmp_path / "out"
+    assert main(["texture", "--mesh", str(tmp_path / "mesh.ply"), "--cameras", str(tmp_path / "cameras.json"),
+                 "--images", str(tmp_path / "images"), "--max-page", "1024", "--no-glb", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "no seams (one view)" in printed and "nan" not in printed.lower(), printed
+    text = (out / "report.json").read_text()
+    assert "NaN" not in text
+    rep = json.loads(text, parse_constant=lambda c: pytest.fail(f"report.json holds {c}"))
+    assert rep["views"] == 1 and rep["seams"]["seam_score"] is None and rep["seams"]["seam_edges"] == 0
+
+
 def test_no_view_sees_any_face_is_an_input_error_leaving_no_output(plane, tmp_path):
     """A mesh whose faces all turn away from the photos (or cameras looking elsewhere) was an IndexError in
     bake.face_colors; now an InputError naming the mesh file and what to check, and nothing is written."""

@@ -22,6 +22,7 @@ import dataclasses
 import glob
 import json
 import logging
+import math
 import re
 import time
 from pathlib import Path
@@ -176,9 +177,16 @@ def run(args) -> int:
             old.unlink()
             log.info("removed %s (written by an earlier run, not by this one)", old)
     pk = report["packing"]
+    sc = report["seams"].get("seam_score")
+    if sc is not None and math.isfinite(sc):
+        seams = f"seam score {sc:.2f}"
+    elif not report["seams"].get("seam_edges"):  # one chart: no edge between two charts to score
+        seams = "no seams (one view)" if report["views"] == 1 else "no seams (one chart)"
+    else:
+        seams = "seam score n/a (no texture detail inside the charts to compare with)"
     print(f"textured {report['faces']} faces from {report['views']} views: {report['charts']['charts']} charts, "
           f"{pk['pages']} page(s) {pk['page_sizes']}, occupancy {pk['occupancy_rectangles']:.2f}, "
-          f"seam score {report['seams']['seam_score']:.2f}, {report['times_s']['total']:.1f} s → {out}")
+          f"{seams}, {report['times_s']['total']:.1f} s → {out}")
     if report["faces_filled"]:  # their colour is interpolated from the neighbouring seen faces
         print(f"  {report['faces_filled']} faces ({100 * report['faces_filled'] / max(report['faces'], 1):.0f} %) are "
               "seen by no photo: their colour is filled in from seen neighbours (add photos of those areas)")
