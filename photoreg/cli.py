@@ -171,15 +171,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _check_out_folder(args) -> None:
     """Every ``--out`` (and ``demo``'s DIR) is a folder: one that exists as a file (or lies under a file) is
-    refused before any work is done."""
+    refused before any work is done. A command whose ``--out`` is one file (``pick``: ``out_file`` set)
+    has it refused when it is an existing folder; an existing file is overwritten."""
     out = getattr(args, "out", None)
     if not isinstance(out, Path):
         return
     flag = getattr(args, "out_arg", "--out")
+    if getattr(args, "out_file", False):
+        if out.is_dir():
+            raise InputError(f"is a folder; {flag} names the {args.out_file} file to write (it is overwritten if it "
+                             "exists)", path=out, field=flag)
+        out = out.parent
     for p in (out, *out.parents):
         if p.exists():
             if not p.is_dir():
-                raise InputError(f"exists and is not a folder; {flag} names the output folder", path=p, field=flag)
+                what = f"the folder of the {args.out_file} file" if getattr(args, "out_file", False) else \
+                    "the output folder"
+                raise InputError(f"exists and is not a folder; {flag} names {what}", path=p, field=flag)
             break
 
 

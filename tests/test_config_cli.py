@@ -653,3 +653,33 @@ def test_texture_project_reads_and_checks_its_texture_table(tmp_path):
     assert from_dict(TextureConfig, data["texture"]).selection == "cost"
     r = _cli("texture", str(proj), "--max-page", "100")  # a flag's bad value names the flag
     assert r.returncode == 2 and "[--max-page] max_page must be a power of two" in r.stderr, r.stderr
+
+
+def test_cli_pick_out_is_a_csv_file_replaced_on_rerun_and_a_folder_is_refused(shared_data, tmp_path):
+    """``pick --out w/pick.csv`` a second time failed ("exists and is not a folder; --out names the output
+    folder") though its help says "write the rows to this CSV"; a folder gave "cannot write file: Is a
+    directory". Now the CSV is replaced whole (the rows of the second pick only) and a folder is refused up
+    front, naming --out and the CSV file it expects."""
+    K = shared_data / "lidar_camera/kitti"
+    if not (K / "velodyne/000000.bin").is_file():
+        pytest.skip(f"{K} not found")
+    r = _cli("render", str(K / "velodyne/000000.bin"), "--camera", str(K / "calib/000000.txt"),
+             "--out", str(tmp_path / "r"), "--stem", "v", "--scale", "0.5")
+    assert r.returncode == 0, r.stdout + r.stderr
+    import numpy as np
+
+    index = np.load(tmp_path / "r" / "v_index.npy")
+    ys, xs = np.nonzero(index >= 0)
+    px = [f"{xs[k]},{ys[k]}" for k in (0, len(xs) // 2, len(xs) - 1)]
+    out = tmp_path / "w" / "pick.csv"
+    r = _cli("pick", str(tmp_path / "r" / "v.json"), *px, "--out", str(out))
+    assert r.returncode == 0 and len(out.read_text().splitlines()) == 4, r.stdout + r.stderr
+    r = _cli("pick", str(tmp_path / "r" / "v.json"), px[1], "--out", str(out))  # again: replaced
+    assert r.returncode == 0, r.stdout + r.stderr
+    rows = out.read_text().splitlines()
+    assert rows[0] == "u,v,X,Y,Z,point" and len(rows) == 2 and rows[1].startswith(px[1] + ","), rows
+    assert int(rows[1].split(",")[-1]) == int(index[int(px[1].split(",")[1]), int(px[1].split(",")[0])])
+    assert [p.name for p in out.parent.iterdir()] == ["pick.csv"]  # no temporary left
+    r = _cli("pick", str(tmp_path / "r" / "v.json"), px[1], "--out", str(tmp_path / "w"))
+    assert r.returncode == 2 and "is a folder" in r.stderr and "--out" in r.stderr and "CSV file" in r.stderr, \
+        r.stderr

@@ -2,6 +2,9 @@
 
     photoreg pick DIR/STEM.json U,V [U,V ...] [--scan SCAN] [--out POINTS.csv]
 
+``--out`` names a CSV file (written under a temporary name and renamed, so an existing file is replaced
+whole); a folder there is refused.
+
 ``DIR/STEM.json`` is what ``photoreg render`` wrote (it names the scan; ``STEM_index.npy`` beside it maps
 each pixel to its scan point). Pick features in ``STEM.png`` with any image viewer, then this prints the
 scan coordinates of each pixel: ``u,v,X,Y,Z,point`` (float64, the scan's own frame, georeferenced or not).
@@ -29,7 +32,9 @@ def add_arguments(p) -> None:
     p.add_argument("pixels", nargs="+", help="render pixels U,V (OpenCV convention: (0,0) is the top-left pixel)")
     p.add_argument("--scan", type=Path, help="the scan file or folder (default: the one the render names)")
     p.add_argument("--radius", type=number(float, ge=0), default=2.0, help="search radius (px) around an empty pixel")
-    p.add_argument("--out", type=Path, help="write the rows to this CSV (default: print them)")
+    p.add_argument("--out", type=Path, help="write the rows to this CSV file, replacing it if it exists (default: "
+                   "print them); its folder is created")
+    p.set_defaults(out_file="CSV")  # --out is a file, not an output folder
 
 
 def _pixels(values: list[str]) -> np.ndarray:
