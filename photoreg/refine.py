@@ -1310,7 +1310,7 @@ def refine_direct(photo, scan, camera_init: Camera, *, mesh=None, config: Direct
                  "the start pose is kept", camera_init.name or "photo", res.score, res.score_start)
         reason = ((reason + "; ") if reason else "") + (
             f"the refinement ended lower than it started (score {res.score:.3f} < {res.score_start:.3f}): "
-            "the start pose is returned")
+            "the result is the start pose")
         res = _assess(pyr, scan, offset, mesh, camera_init, camera_init.copy(), assess_lev, cfg, rng)
     res.history = history
     rot, ctr = _pose_change(res.camera, camera_init)

@@ -329,6 +329,25 @@ def test_locate_cli_takes_a_kitti_scan_and_calibration(shared_data, tmp_path, ca
         assert not out.exists() or not any(out.iterdir())
 
 
+def test_locate_cli_says_no_camera_is_written_when_the_direct_refinement_is_not_trusted(shared_data, tmp_path,
+                                                                                          capsys):
+    """KITTI frame 1 from its calibration: the descent ends lower than it started, so the refinement is not
+    trusted and locate exits 3 writing nothing; the message said "the start pose is returned" (nothing was).
+    It now says that no camera was written and why."""
+    from photoreg.cli import main
+
+    d = shared_data / "lidar_camera" / "kitti"
+    out = tmp_path / "out"
+    rc = main(["locate", str(d / "image_2" / "000001.png"), "--scan", str(d / "velodyne" / "000001.bin"),
+               "--init", str(d / "calib" / "000001.txt"), "--refine", "direct", "--out", str(out)])
+    err = capsys.readouterr().err
+    if rc == 0:  # a better refinement (a future change) writes a camera: then it must be there
+        assert (out / "camera.json").is_file()
+        return
+    assert rc == 3 and not (out.exists() and any(out.iterdir())), err
+    assert "no camera was written" in err and "not trusted" in err and "start pose is returned" not in err, err
+
+
 # ----------------------------------------------------------------------------- errors
 def test_unusable_input_raises_clear_errors(grotto):
     cam, photo, scan = grotto.cameras[0], grotto.photos[0], grotto.scan

@@ -122,7 +122,9 @@ def run(args) -> int:
         if not direct.converged:
             if res is None:
                 raise RegistrationError(f"{args.image}: direct refinement did not converge ({direct.reason}); "
-                                        "try a closer --init or manual --control-points")
+                                        "no camera was written: the refinement is not trusted (locate writes a "
+                                        "camera only from a converged refinement; no option writes an untrusted "
+                                        "one); try a closer --init or manual --control-points")
         elif res is None:
             return _write_direct_only(args, direct)
         elif res.n_inliers < 50:  # weak feature support: the direct optimum is the better estimate
