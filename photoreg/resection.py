@@ -66,6 +66,7 @@ __all__ = [
     "resect",
     "refine_camera",
     "reprojection_errors",
+    "manual_point_residuals",
     "overlay_image",
     "locate_photo",
     "read_control_points",
@@ -185,6 +186,16 @@ def reprojection_errors(camera: Camera, pts2d, pts3d) -> np.ndarray:
     """Per-point reprojection error in pixels (NaN behind the camera)."""
     uv = camera.project(pts3d)
     return np.linalg.norm(uv - np.asarray(pts2d, dtype=np.float64), axis=1)
+
+
+def manual_point_residuals(camera: Camera, uv, xyz, labels, threshold_px: float):
+    """Each manual control point's reprojection error under ``camera`` and whether it agrees with the pose
+    (finite and at most ``threshold_px``, :attr:`LocateConfig.control_threshold_px` in ``register`` and
+    ``locate``): ``(errors, ok, rejected)``, ``rejected`` as ``"LABEL (E px)"`` for each point that does not."""
+    e = reprojection_errors(camera, uv, xyz)
+    ok = np.isfinite(e) & (e <= threshold_px)
+    rejected = [f"{labels[k]} ({e[k]:.1f} px)" for k in np.flatnonzero(~ok)]
+    return e, ok, rejected
 
 
 def _hartley2d(uv):

@@ -609,6 +609,47 @@ def test_control_point_csv_rows_with_too_few_fields_are_refused(tmp_path):
     assert read_control_points(p, labels=True)[2] == ["a", "line 3"]
 
 
+def test_locate_reports_each_manual_point_residual_and_flags_a_wrong_row(grotto, tmp_path, capsys):
+    """A control-point row hundreds of px wrong went unflagged by ``locate`` (console and report.json) while
+    ``register`` flagged it ("line 14 (778.9 px)"): now locate gives each point's residual and names the rows
+    beyond ``control_threshold_px`` the same way (shared helper)."""
+    import cv2
+
+    from photoreg.cli import main
+    from photoreg.synthetic import write_scan_file
+
+    i = 3
+    gt = grotto.cameras[i]
+    xyz = np.array([f["xyz"] for f in grotto.feature_points])
+    uv = gt.project(xyz)
+    vis = np.isfinite(uv).all(axis=1) & gt.in_image(np.nan_to_num(uv, nan=-1e9), margin=5)
+    vis &= grotto.visible(gt, xyz)
+    uv, xyz = uv[vis], xyz[vis]
+    assert len(uv) >= 7  # 6 right ones after the wrong one
+    wrong = uv.copy()
+    wrong[2] = [gt.width - 1 - uv[2, 0], gt.height - 1 - uv[2, 1]]  # the photo's point mirrored: far off
+    off = float(np.linalg.norm(wrong[2] - uv[2]))
+    assert off > 100
+    lines = ["u,v,X,Y,Z"] + [f"{a:.3f},{b:.3f},{x},{y},{z}" for (a, b), (x, y, z) in zip(wrong, xyz)]
+    (tmp_path / "cp.csv").write_text("\n".join(lines) + "\n")
+    cv2.imwrite(str(tmp_path / "photo.jpg"), grotto.photos[i])
+    write_scan_file(tmp_path / "scan.ply", grotto.scan)
+    (tmp_path / "K.json").write_text(json.dumps(gt.copy(R=np.eye(3), t=np.zeros(3)).to_dict()))
+    rc = main(["locate", str(tmp_path / "photo.jpg"), "--scan", str(tmp_path / "scan.ply"), "--control-points",
+               str(tmp_path / "cp.csv"), "--intrinsics", str(tmp_path / "K.json"), "--fix-intrinsics",
+               "--out", str(tmp_path / "out")])
+    text = capsys.readouterr().out
+    assert rc == 0
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())["manual_control_points"]
+    pts = rep["points"]
+    assert len(pts) == len(uv) and [p["label"] for p in pts][2] == "line 4"  # header is line 1
+    assert rep["rejected"] == [f"line 4 ({pts[2]['residual_px']:.1f} px)"] and not pts[2]["agrees"]
+    assert abs(pts[2]["residual_px"] - off) < 0.05 * off  # the measured error is the row's offset
+    assert all(p["agrees"] and p["residual_px"] < 3 for k, p in enumerate(pts) if k != 2)
+    assert rep["n_agree"] == len(uv) - 1
+    assert "1 of" in text and f"line 4 ({pts[2]['residual_px']:.1f} px)" in text and "cp.csv" in text, text
+
+
 def test_locate_refuses_control_points_outside_the_photo(tmp_path, capsys):
     """register refused a click outside the photo, locate accepted it silently (the same check now)."""
     import cv2

@@ -94,6 +94,7 @@ def run(args) -> int:
         uv, xyz, labels = read_control_points(args.control_points, labels=True)
         check_control_points(uv, labels, size, path=args.control_points, image_name=args.image.name)
         cps = (uv, xyz)
+        cp_labels = labels
     from ..errors import RegistrationError
 
     try:
@@ -139,6 +140,21 @@ def run(args) -> int:
                   f"{direct.rotation_change_deg:.3f}° / {direct.center_change * 1000:.1f} mm from it")
             res.report["direct_check"] = direct.to_dict()
     cam = res.camera.copy(name=args.image.name)
+    manual = None
+    if cps is not None:  # each manual point's residual under the pose written, flagged as register does
+        from ..resection import manual_point_residuals
+
+        e, ok, rejected = manual_point_residuals(cam, *cps, cp_labels, cfg.control_threshold_px)
+        manual = {"file": str(args.control_points), "threshold_px": cfg.control_threshold_px,
+                  "n_agree": int(ok.sum()), "rejected": rejected,
+                  "points": [{"label": str(lab), "u": float(u), "v": float(v), "residual_px": float(r),
+                              "agrees": bool(k)} for lab, (u, v), r, k in zip(cp_labels, cps[0], e, ok)]}
+        fin = e[np.isfinite(e)]
+        print(f"{args.image.name}: manual control points: {int(ok.sum())} of {len(ok)} within "
+              f"{cfg.control_threshold_px:g} px of the pose (median {np.median(fin) if len(fin) else np.nan:.2f} px)")
+        if rejected:
+            print(f"  {len(rejected)} of {len(ok)} manual points disagree with the pose (more than "
+                  f"{cfg.control_threshold_px:g} px): {', '.join(rejected)} ({args.control_points})")
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     cam_d = cam.to_dict()
@@ -148,7 +164,8 @@ def run(args) -> int:
     rep = {"image": str(args.image), "scan": str(args.scan), "method": res.method, "planar": res.planar,
            "n_inliers": res.n_inliers, "n_correspondences": len(res.inliers), "rmse_px": res.rmse_px,
            "std_center_m": res.std_center.tolist(), "std_angles_deg": res.std_angles_deg.tolist(),
-           "std_focal_px": res.std_focal_px, "report": res.report}
+           "std_focal_px": res.std_focal_px, "report": res.report,
+           **({"manual_control_points": manual} if manual is not None else {})}
     _atomic(out / "report.json", json.dumps(strict_json(rep), indent=2, default=_jsonable) + "\n")
     lines = ["u,v,X,Y,Z,residual_px,inlier"]
     for (u, v), (x, y, z), e, i in zip(res.points2d, res.points3d, res.residuals, res.inliers):

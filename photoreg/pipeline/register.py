@@ -596,10 +596,10 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
                 uv, X = uv[sel], X[sel]
             extra = {}
             if mcp is not None:  # the manual points the pose agrees with join the feature control
-                from ..resection import reprojection_errors
+                from ..resection import manual_point_residuals
 
-                e = reprojection_errors(res.camera, *mcp)
-                ok = np.isfinite(e) & (e <= _locate_config(cfg, _attribute).control_threshold_px)
+                e, ok, rejected = manual_point_residuals(res.camera, *mcp, manual_labels[name][1],
+                                                         _locate_config(cfg, _attribute).control_threshold_px)
                 extra = {"uv_manual": mcp[0][ok], "xyz_manual": mcp[1][ok]}
                 uv, X = np.concatenate([uv, mcp[0][ok]]), np.concatenate([X, mcp[1][ok]])
             np.savez_compressed(tmp / f"{name}.npz", uv=uv, xyz=X, **extra)
@@ -607,8 +607,6 @@ def register_project(root, *, config: RegisterConfig | None = None, force_from: 
             rep[name] = {"ok": True, "control": int(len(uv)), "rmse_px": float(res.rmse_px),
                          **({"seed_reused": True} if seed is not None and res is seed[2] else {})}
             if mcp is not None:
-                lab = manual_labels[name][1]
-                rejected = [f"{lab[k]} ({e[k]:.1f} px)" for k in np.flatnonzero(~ok)]
                 rep[name].update(manual=int(ok.sum()), manual_rejected=rejected,
                                  features_failed=res.report["locate"].get("features_failed"))
                 if rejected:
