@@ -799,7 +799,8 @@ def _required_inliers(cfg: ResectionConfig, n: int) -> int:
 
 def _registration_advice() -> str:
     return ("try: a closer initial pose (--init), manual control points (--control-points u,v,X,Y,Z), "
-            "a larger threshold_px for blurred or strongly distorted photos, or check that the photo shows this scan")
+            "a larger inlier threshold (locate --threshold PX; threshold_px under [resection] in a project's "
+            "configuration) for blurred or strongly distorted photos, or check that the photo shows this scan")
 
 
 def resect(pts2d, pts3d, image_size, *, camera: Camera | None = None, config: ResectionConfig | None = None,

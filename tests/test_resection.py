@@ -650,6 +650,15 @@ def test_locate_reports_each_manual_point_residual_and_flags_a_wrong_row(grotto,
     assert "1 of" in text and f"line 4 ({pts[2]['residual_px']:.1f} px)" in text and "cp.csv" in text, text
 
 
+def test_failure_advice_names_the_threshold_flag_not_the_field():
+    """The advice said "a larger threshold_px", a name the CLI has no flag for (locate's is --threshold)."""
+    rng = np.random.default_rng(0)
+    with pytest.raises(RegistrationError) as ei:
+        resect(rng.uniform(0, 500, (3, 2)), rng.uniform(-1, 1, (3, 3)) + [0, 0, 5], (640, 480))
+    msg = str(ei.value)
+    assert "locate --threshold" in msg and "larger threshold_px" not in msg, msg
+
+
 def test_locate_refuses_control_points_outside_the_photo(tmp_path, capsys):
     """register refused a click outside the photo, locate accepted it silently (the same check now)."""
     import cv2
