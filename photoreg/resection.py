@@ -1519,5 +1519,7 @@ def locate_photo(photo, scan, *, init: Camera | None = None, intrinsics: Camera 
     rep["time_s"] = time.perf_counter() - t0
     result.report["locate"] = rep
     if progress is not None:
-        progress(cfg.max_rounds, cfg.max_rounds, "done")
+        n_run = len(rep["rounds"])  # the bar ends full; the label says how many of the rounds ran
+        progress(cfg.max_rounds, cfg.max_rounds, f"done after {n_run} round{'s' if n_run != 1 else ''} "
+                 f"(of up to {cfg.max_rounds})")
     return result

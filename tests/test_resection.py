@@ -635,6 +635,13 @@ def test_locate_reports_each_manual_point_residual_and_flags_a_wrong_row(grotto,
     cv2.imwrite(str(tmp_path / "photo.jpg"), grotto.photos[i])
     write_scan_file(tmp_path / "scan.ply", grotto.scan)
     (tmp_path / "K.json").write_text(json.dumps(gt.copy(R=np.eye(3), t=np.zeros(3)).to_dict()))
+    from photoreg.resection import locate_photo
+
+    calls = []  # the progress the CLI's bar shows: it ends full but names the rounds that ran, not the 8 allowed
+    res = locate_photo(grotto.photos[i], grotto.scan, intrinsics=gt, control_points=(wrong, xyz),
+                       progress=lambda d, t, m="": calls.append((d, t, m)))
+    n_run = len(res.report["locate"]["rounds"])
+    assert n_run < 8 and calls[-1] == (8, 8, f"done after {n_run} rounds (of up to 8)"), (n_run, calls[-3:])
     rc = main(["locate", str(tmp_path / "photo.jpg"), "--scan", str(tmp_path / "scan.ply"), "--control-points",
                str(tmp_path / "cp.csv"), "--intrinsics", str(tmp_path / "K.json"), "--fix-intrinsics",
                "--out", str(tmp_path / "out")])
