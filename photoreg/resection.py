@@ -137,6 +137,9 @@ class Resection:
     std_center: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
     std_angles_deg: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
     std_focal_px: float = math.nan
+    #: σ of the centre / angles with the principal point held fixed counted as uncertain (NaN where it was refined)
+    std_center_pp: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    std_angles_pp_deg: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
     report: dict = field(default_factory=dict)
     points2d: np.ndarray | None = None  # the correspondences the camera was estimated from (N, 2) ...
     points3d: np.ndarray | None = None  # ... and (N, 3)
@@ -145,7 +148,18 @@ class Resection:
         c = self.camera
         return (f"{self.method}{' (planar)' if self.planar else ''}: {self.n_inliers}/{len(self.inliers)} inliers, "
                 f"RMSE {self.rmse_px:.3f} px, f {c.fx:.1f} px, k1 {c.dist[0]:+.4f}, "
-                f"σC {np.linalg.norm(self.std_center) * 1000:.1f} mm, σangles {np.max(self.std_angles_deg):.4f}°")
+                f"σC {np.linalg.norm(self.std_center) * 1000:.1f} mm, σangles {np.max(self.std_angles_deg):.4f}°"
+                + self._pp_note())
+
+    def _pp_note(self) -> str:
+        """Where the principal point was held fixed and that matters: the σ with it uncertain."""
+        a, c = np.max(self.std_angles_pp_deg), np.linalg.norm(self.std_center_pp)
+        a0, c0 = np.max(self.std_angles_deg), np.linalg.norm(self.std_center)
+        if not (np.isfinite(a) and np.isfinite(c)) or (a <= 1.5 * a0 and c <= 1.5 * c0):
+            return ""
+        sp = self.report.get("pp_prior_px", math.nan)
+        return (f" (principal point held fixed; unknown to ±{sp:.0f} px it gives σC {c * 1000:.1f} mm, σangles "
+                f"{a:.4f}°: refine_pp / --refine-pp estimates it)")
 
 
 # =============================================================================== utilities
@@ -704,10 +718,15 @@ def local_origin(X, limit: float = 1.0e4) -> np.ndarray | None:
     return np.where(np.abs(c) > limit, np.round(c), 0.0)
 
 
+#: standard deviation (per axis, as a fraction of the larger image side) of a principal point held at its assumed
+#: place: the image centre of an unknown camera is typically 0.2–1 % of the width off (the demo's: 0.25 % / 0.6 %)
+PP_PRIOR_FRACTION = 0.005
+
+
 def refine_camera(camera: Camera, pts2d, pts3d, *, refine_focal: bool = True, refine_pp: bool = False,
                   refine_dist=("k1", "k2"), loss: str = "soft_l1", f_scale: float = 1.0, max_nfev: int = 200,
                   refine_aspect: bool = False, covariance: bool = True,
-                  tr_solver: str = "auto") -> tuple[Camera, dict]:
+                  tr_solver: str = "auto", pp_prior_px: float | None = None) -> tuple[Camera, dict]:
     """Non-linear least-squares refinement of a camera on 2D–3D correspondences.
 
     Parameters: rotation increment ``ω`` (camera frame, ``R = exp([ω]×) R0``), camera centre ``C``
@@ -718,7 +737,11 @@ def refine_camera(camera: Camera, pts2d, pts3d, *, refine_focal: bool = True, re
 
     Returns the camera and a dict: ``names``, ``cov`` (parameter covariance ``σ²(JᵀJ)⁻¹`` over the
     points the robust fit kept), ``std`` (name → standard deviation), ``std_center`` (3,) m,
-    ``std_angles_deg`` (3,), ``std_focal_px``, ``sigma_px``, ``cost``, ``nfev``, ``n_used``.
+    ``std_angles_deg`` (3,), ``std_focal_px``, ``sigma_px``, ``cost``, ``nfev``, ``n_used``. Without
+    ``refine_pp`` also ``std_center_pp`` / ``std_angles_pp_deg``: the same with the principal point held fixed taken
+    as uncertain by ``pp_prior_px`` (default :data:`PP_PRIOR_FRACTION` of the larger image side) per axis, the
+    "consider covariance" of the fixed parameter: an 8 px offset of the true principal point, unmodelled, moved a
+    pose from 10 control points by 0.29° while σangles said 0.0085°.
     """
     from scipy.optimize import least_squares
 
@@ -727,7 +750,8 @@ def refine_camera(camera: Camera, pts2d, pts3d, *, refine_focal: bool = True, re
     if o is not None:  # georeferenced points: solve in a local frame (see local_origin)
         cam, info = refine_camera(camera.shifted(o), uv, X - o, refine_focal=refine_focal, refine_pp=refine_pp,
                                   refine_dist=refine_dist, loss=loss, f_scale=f_scale, max_nfev=max_nfev,
-                                  refine_aspect=refine_aspect, covariance=covariance, tr_solver=tr_solver)
+                                  refine_aspect=refine_aspect, covariance=covariance, tr_solver=tr_solver,
+                                  pp_prior_px=pp_prior_px)
         return cam.shifted(-o), info
     refine_dist = tuple(refine_dist)
     refine_aspect = refine_aspect and refine_focal
@@ -779,6 +803,14 @@ def refine_camera(camera: Camera, pts2d, pts3d, *, refine_focal: bool = True, re
     info.update(cov=cov, sigma_px=math.sqrt(s2), n_used=int(keep.sum()),
                 std={n: float(s) for n, s in zip(names, std)},
                 std_center=std[3:6].copy(), std_angles_deg=np.degrees(std[0:3]))
+    if not refine_pp and np.isfinite(cov).all():
+        # the principal point held fixed is itself uncertain: its effect on the estimate ("consider covariance",
+        # Schmidt): dx/dc = −(JᵀJ)⁻¹ Jᵀ J_c with J_c the residuals' derivative in (cx, cy), an identity per point
+        sp = PP_PRIOR_FRACTION * max(camera.width, camera.height) if pp_prior_px is None else float(pp_prior_px)
+        Jc = np.stack([J[0::2].sum(axis=0), J[1::2].sum(axis=0)], axis=1)  # Jᵀ J_c, (p, 2)
+        S = -Ninv @ Jc
+        std_pp = np.sqrt(np.abs(np.diag(cov + sp * sp * (S @ S.T))))
+        info.update(pp_prior_px=sp, std_center_pp=std_pp[3:6].copy(), std_angles_pp_deg=np.degrees(std_pp[0:3]))
     if refine_focal:
         info["std_focal_px"] = float(std[6])
     return out, info
@@ -964,10 +996,16 @@ def resect(pts2d, pts3d, image_size, *, camera: Camera | None = None, config: Re
                   histogram=_histogram(res, thr), refined=info.get("names", []), std=info.get("std", {}),
                   sigma_px=info.get("sigma_px", math.nan), distortion_terms=list(dist_terms),
                   time_s=time.perf_counter() - t_start)
+    if "pp_prior_px" in info:
+        report.update(pp_prior_px=info["pp_prior_px"], std_center_pp=np.asarray(info["std_center_pp"]).tolist(),
+                      std_angles_pp_deg=np.asarray(info["std_angles_pp_deg"]).tolist())
     return Resection(camera=cam, inliers=inl, rmse_px=rmse, residuals=res, n_inliers=n_in, planar=planar,
                      method=method, std_center=np.asarray(info.get("std_center", np.full(3, np.nan))),
                      std_angles_deg=np.asarray(info.get("std_angles_deg", np.full(3, np.nan))),
-                     std_focal_px=float(info.get("std_focal_px", math.nan)), report=report, points2d=uv,
+                     std_focal_px=float(info.get("std_focal_px", math.nan)),
+                     std_center_pp=np.asarray(info.get("std_center_pp", np.full(3, np.nan))),
+                     std_angles_pp_deg=np.asarray(info.get("std_angles_pp_deg", np.full(3, np.nan))),
+                     report=report, points2d=uv,
                      points3d=X)
 
 
@@ -1354,8 +1392,11 @@ def _unscale_resection(r: Resection, s: float, size: tuple[int, int]) -> Resecti
     res = np.asarray(r.residuals, np.float64) / s
     inl = np.asarray(r.inliers, bool)
     rmse = float(np.sqrt(np.mean(res[inl] ** 2))) if inl.any() else r.rmse_px / s
+    report = {**r.report, "working_scale": s}
+    if "pp_prior_px" in report:
+        report["pp_prior_px"] = report["pp_prior_px"] / s
     return dataclasses.replace(r, camera=cam, points2d=p2, residuals=res, rmse_px=rmse,
-                               std_focal_px=r.std_focal_px / s, report={**r.report, "working_scale": s})
+                               std_focal_px=r.std_focal_px / s, report=report)
 
 
 def _pixel_motion(a: Camera, b: Camera, X) -> float:

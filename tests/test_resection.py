@@ -116,6 +116,37 @@ def test_covariance_predicts_the_scatter_of_repeated_estimates():
     assert abs(info["sigma_px"] - 0.5) < 0.08
 
 
+def test_covariance_counts_the_principal_point_held_fixed():
+    """Monte Carlo: cameras whose true principal point lies off the image centre (drawn with σ = the prior,
+    PP_PRIOR_FRACTION of the larger side), refined from 12 control points with the principal point held at the
+    centre. The plain σ (noise only) is far below the scatter of the angles and centres (a user trial: 0.288° off
+    with σangles 0.0085°); std_angles_pp_deg / std_center_pp, which count the fixed principal point as uncertain,
+    match it, and Resection.summary says so."""
+    from photoreg.resection import PP_PRIOR_FRACTION
+
+    rng = np.random.default_rng(11)
+    sp = PP_PRIOR_FRACTION * 1600
+    centre = Camera.look_at([0, 0, 0], [0, 0, 10], up=(0, -1, 0), width=1600, height=1200, f=1280.0)
+    angles, centres, plain, with_pp = [], [], [], []
+    for _ in range(60):
+        gt = centre.copy(cx=centre.cx + rng.normal(0, sp), cy=centre.cy + rng.normal(0, sp))
+        X = gt.unproject(rng.uniform([100, 100], [1500, 1100], (12, 2)), rng.uniform(4, 8, 12))
+        uv = gt.project(X) + rng.normal(0, 0.3, (len(X), 2))
+        cam, info = refine_camera(centre, uv, X, refine_focal=True, refine_dist=(), loss="linear")
+        assert cam.cx == centre.cx and info["pp_prior_px"] == sp
+        angles.append(np.degrees(rotation_vector(cam.R @ gt.R.T)))
+        centres.append(cam.center - gt.center)
+        plain.append(np.r_[info["std_angles_deg"], info["std_center"]])
+        with_pp.append(np.r_[info["std_angles_pp_deg"], info["std_center_pp"]])
+    emp = np.r_[np.sqrt(np.mean(np.square(angles), axis=0)), np.sqrt(np.mean(np.square(centres), axis=0))]
+    ratio_pp = emp / np.median(with_pp, axis=0)
+    ratio_plain = emp / np.median(plain, axis=0)
+    assert np.all((ratio_pp > 0.6) & (ratio_pp < 1.6)), ratio_pp
+    assert np.max(ratio_plain) > 5, ratio_plain  # the noise-only σ is overconfident by this much at least
+    r = resect(uv, X, (1600, 1200), camera=centre)
+    assert "principal point held fixed" in r.summary() and r.report["pp_prior_px"] == sp
+
+
 def rotation_vector(R):
     from scipy.spatial.transform import Rotation
 
