@@ -223,8 +223,15 @@ def test_e57_values_and_merge(caplog):
     assert len(c16) == 153 and sorted(np.unique(c16.rgb, axis=0).tolist()) == [[0, 0, 255], [0, 255, 0], [255, 0, 0]]
     ab = load_scans(SCANS / "e57" / "A_B.e57")
     assert [len(s) for s in ab] == [2, 4]
-    m = load_scan(SCANS / "e57" / "A_B.e57")
-    assert len(m) == 6 and m.intensity_range == (0.0, pytest.approx(257.8960266113281))
+    with caplog.at_level(logging.WARNING):
+        m = load_scan(SCANS / "e57" / "A_B.e57")
+    # its two scans' intensities are on scales ~300× apart (0–0.873 and 0–257.9): each is mapped to 0–1 by its own
+    assert len(m) == 6 and m.intensity_range == (0.0, 1.0) and "different scales" in caplog.text
+    spans = [s.intensity_range[1] - s.intensity_range[0] for s in ab]
+    assert spans[0] == pytest.approx(0.873047, abs=1e-5) and spans[1] == pytest.approx(257.8960266113281)
+    np.testing.assert_allclose(m.intensity, np.concatenate([(s.intensity - s.intensity_range[0]) / w
+                                                            for s, w in zip(ab, spans)]), rtol=1e-6)
+    caplog.clear()
     with pytest.raises(InputError, match="2 scans"):
         load_scan(SCANS / "e57" / "A_B.e57", merge=False)
     with caplog.at_level(logging.WARNING):

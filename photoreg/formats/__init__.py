@@ -465,9 +465,13 @@ def _merge_intensity_scales(scans: list[Scan], merged: Scan, where) -> None:
         merged.intensity[o:o + n] = (merged.intensity[o:o + n] - a) / w
         o += n
     merged.intensity_range = (0.0, 1.0)
+    by_file = len({s.source for s in scans}) == len(scans)  # a folder's files, else the scans of one file
+
+    def label(i, s):
+        return Path(s.source).name if by_file and s.source else (s.name or f"scan {i + 1}")
+
     log.warning("%s: the scans' intensities are on different scales (%s); each is mapped to 0–1 by its own range",
-                where, ", ".join(f"{Path(s.source).name if s.source else s.name or i}: {a:g}–{b:g}"
-                                 for i, (s, (a, b)) in enumerate(zip(scans, spans))))
+                where, ", ".join(f"{label(i, s)}: {a:g}–{b:g}" for i, (s, (a, b)) in enumerate(zip(scans, spans))))
 
 
 def list_scan_images(path) -> list[ScanImage]:
