@@ -527,6 +527,15 @@ def test_viewpoint_search_stops_at_its_time_limit(grotto):
         locate_photo(noise, grotto.scan, search=True, intrinsics=grotto.cameras[0], config=cfg)
 
 
+def _visible_feature_points(grotto, cam):
+    """(uv, xyz) of the grotto's feature points (painting corners) that ``cam`` sees, ≥ 5 px inside its image."""
+    xyz = np.array([f["xyz"] for f in grotto.feature_points])
+    uv = cam.project(xyz)
+    vis = np.isfinite(uv).all(axis=1) & cam.in_image(np.nan_to_num(uv, nan=-1e9), margin=5)
+    vis &= grotto.visible(cam, xyz)
+    return uv[vis], xyz[vis]
+
+
 def test_locate_command_with_control_points(grotto, tmp_path):
     """`photoreg locate` from ≥ 6 control points (painting corners), end to end with files."""
     import cv2
@@ -536,17 +545,14 @@ def test_locate_command_with_control_points(grotto, tmp_path):
 
     i = 3
     gt = grotto.cameras[i]
-    xyz = np.array([f["xyz"] for f in grotto.feature_points])
-    uv = gt.project(xyz)
-    vis = np.isfinite(uv).all(axis=1) & gt.in_image(np.nan_to_num(uv, nan=-1e9), margin=5)
-    vis &= grotto.visible(gt, xyz)
-    assert vis.sum() >= 6
+    uv, xyz = _visible_feature_points(grotto, gt)
+    assert len(uv) >= 6
     rng = np.random.default_rng(0)
     lines = ["name,u,v,X,Y,Z"] + [f"p{k},{a + rng.normal(0, 1):.3f},{b + rng.normal(0, 1):.3f},{x},{y},{z}"
-                                  for k, ((a, b), (x, y, z)) in enumerate(zip(uv[vis], xyz[vis]))]
+                                  for k, ((a, b), (x, y, z)) in enumerate(zip(uv, xyz))]
     (tmp_path / "cp.csv").write_text("\n".join(lines) + "\n")
     cp_uv, cp_xyz = read_control_points(tmp_path / "cp.csv")
-    assert np.allclose(cp_xyz, xyz[vis])
+    assert np.allclose(cp_xyz, xyz)
     cv2.imwrite(str(tmp_path / "photo.jpg"), grotto.photos[i])
     write_scan_file(tmp_path / "scan.ply", grotto.scan)
     (tmp_path / "K.json").write_text(json.dumps(gt.copy(R=np.eye(3), t=np.zeros(3)).to_dict()))
@@ -651,11 +657,7 @@ def test_locate_reports_each_manual_point_residual_and_flags_a_wrong_row(grotto,
 
     i = 3
     gt = grotto.cameras[i]
-    xyz = np.array([f["xyz"] for f in grotto.feature_points])
-    uv = gt.project(xyz)
-    vis = np.isfinite(uv).all(axis=1) & gt.in_image(np.nan_to_num(uv, nan=-1e9), margin=5)
-    vis &= grotto.visible(gt, xyz)
-    uv, xyz = uv[vis], xyz[vis]
+    uv, xyz = _visible_feature_points(grotto, gt)
     assert len(uv) >= 7  # 6 right ones after the wrong one
     wrong = uv.copy()
     wrong[2] = [gt.width - 1 - uv[2, 0], gt.height - 1 - uv[2, 1]]  # the photo's point mirrored: far off

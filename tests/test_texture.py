@@ -236,6 +236,29 @@ def test_filled_faces_shade_smoothly_across_their_edges(plane):
     assert np.percentile(jump, 95) < 2.0 and jump.max() < 4.0, (np.percentile(jump, 95), jump.max())
 
 
+def _assert_inside_pages_without_overlap(ch, pk):
+    """Every chart's rectangle lies inside its page, and no two overlap."""
+    for p, (w, h) in enumerate(pk.page_sizes):
+        occ = np.zeros((h, w), np.int32)
+        for c in np.flatnonzero(pk.chart_page == p):
+            x, y = pk.chart_offset[c]
+            cw, chh = ch.bbox[c, 2] - ch.bbox[c, 0], ch.bbox[c, 3] - ch.bbox[c, 1]
+            assert x + cw <= w and y + chh <= h
+            occ[y:y + chh, x:x + cw] += 1
+        assert occ.max() <= 1
+
+
+def _round_robin_charts(mesh, cams, photos, padding: int):
+    """(charts, labels, visibility): faces labelled with the cameras in turn (-1 where that one does not see the
+    face), so many small charts."""
+    views = prepare_views(cams, photos)
+    vis = visibility(mesh, views)
+    pairs, _ = face_adjacency(mesh.faces)
+    labels = np.arange(mesh.n_faces) % len(cams)
+    labels[~vis.visible[np.arange(mesh.n_faces), labels]] = -1
+    return build_charts(mesh, labels, views.cameras, pairs, scale=1.0, padding=padding), labels, vis
+
+
 def test_packing_respects_page_limit_and_lowers_texel_scale(plane):
     mesh, cams, photos = plane
     res = texture_mesh(mesh, cams, photos, TextureConfig(max_page=256, blend=False))
@@ -243,47 +266,23 @@ def test_packing_respects_page_limit_and_lowers_texel_scale(plane):
     assert rep["texel_scale"] < 1.0  # the 320 px charts cannot fit 256² pages at one texel per pixel
     assert all(w <= 256 and h <= 256 for w, h in rep["packing"]["page_sizes"])
     # many small charts into small pages: several pages, rectangles never overlap
-    views = prepare_views(cams, photos)
-    vis = visibility(mesh, views)
-    pairs, _ = face_adjacency(mesh.faces)
-    labels = np.arange(mesh.n_faces) % len(cams)
-    labels[~vis.visible[np.arange(mesh.n_faces), labels]] = -1
-    ch = build_charts(mesh, labels, views.cameras, pairs, scale=1.0, padding=2)
+    ch, _, _ = _round_robin_charts(mesh, cams, photos, padding=2)
     pk = pack_charts(ch, max_page=256)
     assert pk.report["pages"] > 1
-    for p, (w, h) in enumerate(pk.page_sizes):
-        occ = np.zeros((h, w), np.int32)
-        for c in np.flatnonzero(pk.chart_page == p):
-            x, y = pk.chart_offset[c]
-            cw, chh = ch.bbox[c, 2] - ch.bbox[c, 0], ch.bbox[c, 3] - ch.bbox[c, 1]
-            assert x + cw <= w and y + chh <= h
-            occ[y:y + chh, x:x + cw] += 1
-        assert occ.max() <= 1
+    _assert_inside_pages_without_overlap(ch, pk)
     with pytest.raises(InputError, match="power of two"):
         pack_charts(ch, max_page=1000)
 
 
 def test_charts_over_four_pages_of_area_pack_and_large_scales_drop_until_charts_fit(plane):
     mesh, cams, photos = plane
-    views = prepare_views(cams, photos)
-    vis = visibility(mesh, views)
-    pairs, _ = face_adjacency(mesh.faces)
-    labels = np.arange(mesh.n_faces) % len(cams)
-    labels[~vis.visible[np.arange(mesh.n_faces), labels]] = -1
     # every chart fits a 256² page but together they exceed 4 pages of area: the first candidate page side was
     # above max_page, none was tried, and pack_charts failed with a TypeError
-    ch = build_charts(mesh, labels, views.cameras, pairs, scale=1.0, padding=8)
+    ch, labels, vis = _round_robin_charts(mesh, cams, photos, padding=8)
     assert (ch.bbox[:, 2:] - ch.bbox[:, :2]).max() <= 256 and ch.report["chart_texels"] > 4 * 256 ** 2
     pk = pack_charts(ch, max_page=256, merge=False)
     assert pk.report["pages"] >= 5 and all(w <= 256 and h <= 256 for w, h in pk.page_sizes)
-    for p, (w, h) in enumerate(pk.page_sizes):
-        occ = np.zeros((h, w), np.int32)
-        for c in np.flatnonzero(pk.chart_page == p):
-            x, y = pk.chart_offset[c]
-            cw, chh = ch.bbox[c, 2] - ch.bbox[c, 0], ch.bbox[c, 3] - ch.bbox[c, 1]
-            assert x + cw <= w and y + chh <= h
-            occ[y:y + chh, x:x + cw] += 1
-        assert occ.max() <= 1
+    _assert_inside_pages_without_overlap(ch, pk)
     res = texture_mesh(mesh, cams, photos, TextureConfig(max_page=256, padding=8, blend=False, level=False),
                        labels=labels, vis=vis)
     assert res.report["packing"]["pages"] >= 5
