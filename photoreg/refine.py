@@ -1298,7 +1298,7 @@ def refine_direct(photo, scan, camera_init: Camera, *, mesh=None, config: Direct
         if ran_away or reason:
             break
     if progress is not None:
-        progress(total_rounds, total_rounds, "assessing")
+        progress(total_rounds, total_rounds, f"assessing (after {done_rounds} rounds of up to {total_rounds})")
     # the verdict is made at a fixed working resolution (sharpness and peak height are per pixel)
     assess_lev = finest
     while assess_lev + 1 < n_lev and pyr.levels[assess_lev].shape[1] > cfg.assess_max_width:

@@ -251,7 +251,12 @@ def test_photo_finer_than_the_scan_is_refined_and_assessed_at_the_scan_resolutio
 def test_ten_degree_start_converges_or_reports_failure(grotto):
     cam = grotto.cameras[1]
     start = perturb_camera(cam, 10.0, 0.10, np.random.default_rng(11))
-    res = refine_direct(grotto.photos[1], grotto.scan, start, config=DirectConfig(max_rounds=2))
+    said = []
+    res = refine_direct(grotto.photos[1], grotto.scan, start, config=DirectConfig(max_rounds=2),
+                        progress=lambda done, total, msg: said.append((done, total, msg)))
+    # the last progress line says how many rounds ran (it read '8/8 assessing' whatever ran)
+    rounds = sum(1 for h in res.history if h.get("round") != "search")  # the rounds, not the rotation search
+    assert said[-1][0] == said[-1][1] and f"after {rounds} rounds of up to {said[-1][1]}" in said[-1][2], said[-1]
     rot, ctr = res.camera.pose_error(cam)
     if res.converged:  # a 'good' verdict must come with a good pose
         assert rot < 0.2 and ctr < 0.01, res.summary()
