@@ -127,14 +127,16 @@ class Project:
         """The scan files in ``scan/`` (those :func:`photoreg.formats.scan_files` reads: by name, notes and hidden
         files passed over), each checked by :func:`~photoreg.formats.detect_scan_format`, so a damaged or
         mislabelled one is named now, not after SfM."""
-        from ..formats import SCAN_SUFFIXES, TEXT_SUFFIXES, detect_scan_format, is_scan_candidate
+        from ..formats import SCAN_SUFFIXES, detect_scan_format, scan_files
 
         d = self.root / "scan"
-        files = sorted((p for p in d.iterdir() if is_scan_candidate(p)), key=lambda p: p.name) if d.is_dir() else []
-        if not files:
-            raise InputError(f"project has no scan (expected scan/ with one of {sorted(SCAN_SUFFIXES)}; "
-                             f"{'/'.join(TEXT_SUFFIXES)} files count when they hold lines of numbers)",
+        if not d.is_dir():
+            raise InputError(f"project has no scan (expected scan/ with one of {sorted(SCAN_SUFFIXES)})",
                              path=self.root, field="scan")
+        try:
+            files = scan_files(d)
+        except InputError as e:  # the readers' own rule and message, as the project's
+            raise InputError(f"project has no scan in scan/: {e.message}", path=self.root, field="scan") from None
         for f in files:
             detect_scan_format(f)
         return files
